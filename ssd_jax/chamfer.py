@@ -1,0 +1,121 @@
+"""Chamfer distance between point clouds, the metric of every table.
+
+Definitions (the paper, Eq. CDdef, and DESIGN.md "Metric"):
+
+    one_way(A, B)          = mean_{a in A} min_{b in B} ||a - b||^2
+    chamfer_distance(A, B) = (one_way(A, B) + one_way(B, A)) / 2
+
+Both are jit-able, vmap-able over a leading batch axis and differentiable in
+both clouds. They are memory-bounded: nearest neighbours are searched in
+chunks of ``chunk_size`` rows of A, so a (20k, 3) x (20k, 3) pair never holds
+more than ``chunk_size x len(B)`` distances at once. The nearest-neighbour
+index is found without gradient and the squared distance to that neighbour is
+then recomputed exactly, which gives the gradient of the min almost
+everywhere without storing any distance matrix for the backward pass.
+
+Padded clouds carry boolean masks (True = a real point). A masked-out point of
+A does not enter the mean, a masked-out point of B is never a nearest
+neighbour. Every cloud must have at least one real point.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+DEFAULT_CHUNK_SIZE = 1024
+
+
+def _pairwise_sq_dist(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Squared distances, (n, 3) x (m, 3) -> (n, m), via one matmul."""
+    a_sq = jnp.sum(a * a, axis=-1)[:, None]
+    b_sq = jnp.sum(b * b, axis=-1)[None, :]
+    return jnp.maximum(a_sq + b_sq - 2.0 * (a @ b.T), 0.0)
+
+
+def nearest_index(
+    a: jax.Array,
+    b: jax.Array,
+    b_mask: jax.Array | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+) -> jax.Array:
+    """Index into ``b`` of the nearest real point of ``b`` for every point of ``a``.
+
+    Args:
+      a: (n, 3) float query points.
+      b: (m, 3) float candidate points.
+      b_mask: optional (m,) bool, True where ``b`` holds a real point.
+      chunk_size: rows of ``a`` searched at once; bounds memory at
+        ``chunk_size * m`` distances.
+
+    Returns:
+      (n,) int32 indices. No gradient flows through them.
+    """
+    a = jax.lax.stop_gradient(a)
+    b = jax.lax.stop_gradient(b)
+    n = a.shape[0]
+    chunk = max(1, min(chunk_size, n))
+    num_chunks = -(-n // chunk)
+    padded = jnp.zeros((num_chunks * chunk, a.shape[1]), a.dtype).at[:n].set(a)
+    penalty = None if b_mask is None else jnp.where(b_mask, 0.0, jnp.inf).astype(a.dtype)
+
+    def search(a_chunk: jax.Array) -> jax.Array:
+        dist = _pairwise_sq_dist(a_chunk, b)
+        if penalty is not None:
+            dist = dist + penalty[None, :]
+        return jnp.argmin(dist, axis=1).astype(jnp.int32)
+
+    indices = jax.lax.map(search, padded.reshape(num_chunks, chunk, a.shape[1]))
+    return indices.reshape(-1)[:n]
+
+
+def one_way(
+    a: jax.Array,
+    b: jax.Array,
+    a_mask: jax.Array | None = None,
+    b_mask: jax.Array | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+) -> jax.Array:
+    """Mean over real points of ``a`` of the squared distance to the nearest real point of ``b``.
+
+    Args:
+      a: (n, 3) float.
+      b: (m, 3) float.
+      a_mask: optional (n,) bool, True where ``a`` holds a real point.
+      b_mask: optional (m,) bool, True where ``b`` holds a real point.
+      chunk_size: rows of ``a`` searched at once.
+
+    Returns:
+      scalar, differentiable in ``a`` and ``b``.
+    """
+    index = nearest_index(a, b, b_mask, chunk_size)
+    sq_dist = jnp.sum((a - b[index]) ** 2, axis=-1)
+    if a_mask is None:
+        return jnp.mean(sq_dist)
+    weights = a_mask.astype(sq_dist.dtype)
+    return jnp.sum(sq_dist * weights) / jnp.sum(weights)
+
+
+def chamfer_distance(
+    a: jax.Array,
+    b: jax.Array,
+    a_mask: jax.Array | None = None,
+    b_mask: jax.Array | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+) -> jax.Array:
+    """Two-way Chamfer distance ``(one_way(a, b) + one_way(b, a)) / 2``.
+
+    Args:
+      a: (n, 3) float.
+      b: (m, 3) float.
+      a_mask: optional (n,) bool for padded ``a``.
+      b_mask: optional (m,) bool for padded ``b``.
+      chunk_size: rows searched at once in each direction.
+
+    Returns:
+      scalar, differentiable in ``a`` and ``b``; vmap over a leading axis for
+      batches.
+    """
+    forward = one_way(a, b, a_mask, b_mask, chunk_size)
+    backward = one_way(b, a, b_mask, a_mask, chunk_size)
+    return 0.5 * (forward + backward)
