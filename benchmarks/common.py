@@ -1,0 +1,84 @@
+"""Shared benchmark tools: timing with warm-up, the machine's matmul reference, JSON and tables.
+
+Every benchmark reports its figures next to the same run's jitted float32
+matmul throughput, so ratios (fraction of the machine's best) stay meaningful
+on a noisy or shared machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def time_call(fn: Callable[[], Any], repeats: int = 20, warmup: int = 2) -> dict:
+    """Median and spread of ``fn()`` wall time in milliseconds, after ``warmup`` calls.
+
+    ``fn`` must return JAX arrays (or a pytree of them); each call is waited on
+    with ``jax.block_until_ready`` so asynchronous dispatch is not mistaken for
+    speed.
+    """
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        samples.append((time.perf_counter() - start) * 1e3)
+    return {
+        "median_ms": statistics.median(samples),
+        "min_ms": min(samples),
+        "max_ms": max(samples),
+        "repeats": repeats,
+    }
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
+    """Jitted float32 (size x size) @ (size x size) throughput in GFLOP/s (2 size^3 flops a call)."""
+    key_a, key_b = jax.random.split(jax.random.PRNGKey(0))
+    a = jax.random.normal(key_a, (size, size), jnp.float32)
+    b = jax.random.normal(key_b, (size, size), jnp.float32)
+    matmul = jax.jit(jnp.matmul)
+    timing = time_call(lambda: matmul(a, b), repeats=repeats, warmup=2)
+    return 2.0 * size**3 / (timing["median_ms"] * 1e-3) / 1e9
+
+
+def machine_info(matmul_size: int = 1024) -> dict:
+    """The machine's description and its matmul reference, measured now."""
+    return {
+        "matmul_gflops": matmul_gflops(matmul_size),
+        "matmul_size": matmul_size,
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "jax_backend": jax.default_backend(),
+        "jax_version": jax.__version__,
+    }
+
+
+def write_json(payload: dict, path: str | os.PathLike | None) -> None:
+    """Writes ``payload`` as indented JSON to ``path`` (no-op for None)."""
+    if path is None:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
+
+
+def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
+    """A GitHub-flavoured markdown table; floats printed with 4 significant digits."""
+
+    def cell(value: Any) -> str:
+        return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
