@@ -1,0 +1,179 @@
+"""Train/test splits of a dataset, named after the paper's experiments (DESIGN.md, "Splits").
+
+``make(name, dataset, **options) -> Split(train, test)``; every split is a pure
+function of the dataset and its options, deterministic for a seed:
+
+    known        train = test = everything (Table I)
+    random       test = ``num_withheld`` forces per object chosen by ``seed``
+    lowest       test = the ``num_withheld`` smallest ||u|| per object
+    highest      test = the ``num_withheld`` largest ||u|| per object
+    direction    train = forces with u_y >= 0, test = forces with u_y < 0
+    no_deformed  test = every deformation of object ``target``
+    k_deformed   as no_deformed, but ``k`` deformations of ``target``
+                 (chosen by ``seed``) stay in train
+
+Nominal shapes are always in train (``known`` also tests them). Scenes keep
+the dataset's order. Forces are ranked by magnitude in float64, ties broken
+by deformation id; random choices draw from deformations sorted by id.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from typing import Callable
+
+import numpy as np
+
+from ssd_jax.data.scene import DataError, Dataset, Scene
+
+DEFAULT_NUM_WITHHELD = 5
+DEFAULT_TARGET = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """A training set and the test set held out from it."""
+
+    train: Dataset
+    test: Dataset
+
+
+def _by_keys(dataset: Dataset, test_keys: set) -> Split:
+    """Split with the scenes whose key is in ``test_keys`` as test, the rest as train."""
+    return Split(
+        train=dataset.select(lambda s: s.key not in test_keys),
+        test=dataset.select(lambda s: s.key in test_keys),
+    )
+
+
+def _check_count(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise DataError(f"split option '{name}' must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _deformed_by_id(dataset: Dataset, object_id: int) -> list[Scene]:
+    return sorted(dataset.deformed(object_id), key=lambda s: s.deform_id)
+
+
+def _withheld_per_object(
+    dataset: Dataset, num_withheld: int, choose: Callable[[list[Scene]], list[Scene]]
+) -> Split:
+    """Test = ``choose(deformations of the object)`` for each object; errors if too few forces."""
+    num_withheld = _check_count("num_withheld", num_withheld, 1)
+    test_keys = set()
+    for object_id in dataset.object_ids:
+        deformed = _deformed_by_id(dataset, object_id)
+        if len(deformed) < num_withheld:
+            raise DataError(
+                f"object {object_id} has {len(deformed)} deformations, fewer than the "
+                f"{num_withheld} to withhold (option num_withheld)"
+            )
+        test_keys.update(s.key for s in choose(deformed))
+    return _by_keys(dataset, test_keys)
+
+
+def _force_magnitude(scene: Scene) -> float:
+    return float(np.linalg.norm(scene.force.astype(np.float64)))
+
+
+def known(dataset: Dataset) -> Split:
+    """Train and test are both the whole dataset (Table I)."""
+    return Split(train=dataset, test=dataset)
+
+
+def random(dataset: Dataset, num_withheld: int = DEFAULT_NUM_WITHHELD, seed: int = 0) -> Split:
+    """Withholds ``num_withheld`` forces per object, drawn without replacement by ``seed``."""
+    rng = np.random.default_rng(_check_count("seed", seed, 0))
+
+    def choose(deformed: list[Scene]) -> list[Scene]:
+        picked = rng.choice(len(deformed), size=num_withheld, replace=False)
+        return [deformed[i] for i in picked]
+
+    return _withheld_per_object(dataset, num_withheld, choose)
+
+
+def lowest(dataset: Dataset, num_withheld: int = DEFAULT_NUM_WITHHELD) -> Split:
+    """Withholds the ``num_withheld`` smallest-magnitude forces of each object."""
+    return _withheld_per_object(
+        dataset, num_withheld, lambda d: sorted(d, key=_force_magnitude)[:num_withheld]
+    )
+
+
+def highest(dataset: Dataset, num_withheld: int = DEFAULT_NUM_WITHHELD) -> Split:
+    """Withholds the ``num_withheld`` largest-magnitude forces of each object."""
+    return _withheld_per_object(
+        dataset, num_withheld, lambda d: sorted(d, key=_force_magnitude)[len(d) - num_withheld:]
+    )
+
+
+def direction(dataset: Dataset) -> Split:
+    """Train: nominal shapes and forces with u_y >= 0; test: forces with u_y < 0."""
+    return _by_keys(dataset, {s.key for s in dataset.deformed() if s.force[1] < 0})
+
+
+def _target_deformations(dataset: Dataset, target) -> list[Scene]:
+    if isinstance(target, bool) or not isinstance(target, (int, np.integer)):
+        raise DataError(f"split option 'target' must be an object id (int), got {target!r}")
+    if target not in dataset.object_ids:
+        raise DataError(f"unknown target object {target}; the dataset has objects {list(dataset.object_ids)}")
+    deformed = _deformed_by_id(dataset, int(target))
+    if not deformed:
+        raise DataError(f"target object {target} has no deformations to test")
+    return deformed
+
+
+def no_deformed(dataset: Dataset, target: int = DEFAULT_TARGET) -> Split:
+    """Test: every deformation of ``target``; train: the rest (its nominal shape included)."""
+    return _by_keys(dataset, {s.key for s in _target_deformations(dataset, target)})
+
+
+def k_deformed(dataset: Dataset, k: int, target: int = DEFAULT_TARGET, seed: int = 0) -> Split:
+    """As ``no_deformed``, with ``k`` deformations of ``target`` (drawn by ``seed``) kept in train."""
+    deformed = _target_deformations(dataset, target)
+    k = _check_count("k", k, 0)
+    if k >= len(deformed):
+        raise DataError(
+            f"k = {k} must be smaller than the {len(deformed)} deformations of target object "
+            f"{target}, so that some are left to test"
+        )
+    rng = np.random.default_rng(_check_count("seed", seed, 0))
+    kept = set(rng.choice(len(deformed), size=k, replace=False).tolist())
+    return _by_keys(dataset, {s.key for i, s in enumerate(deformed) if i not in kept})
+
+
+_SPLITS: dict[str, Callable[..., Split]] = {
+    "known": known,
+    "random": random,
+    "lowest": lowest,
+    "highest": highest,
+    "direction": direction,
+    "no_deformed": no_deformed,
+    "k_deformed": k_deformed,
+}
+NAMES = tuple(_SPLITS)
+
+
+def make(name: str, dataset: Dataset, **options) -> Split:
+    """The split ``name`` of ``dataset``; DataError for unknown names or options, or impossible ones.
+
+    Options per split: random (num_withheld, seed), lowest/highest
+    (num_withheld), no_deformed (target), k_deformed (k, target, seed).
+    """
+    if name not in _SPLITS:
+        raise DataError(f"unknown split {name!r}; valid splits: {', '.join(NAMES)}")
+    split_fn = _SPLITS[name]
+    parameters = list(inspect.signature(split_fn).parameters.values())[1:]
+    accepted = [p.name for p in parameters]
+    unexpected = sorted(set(options) - set(accepted))
+    if unexpected:
+        allowed = ", ".join(accepted) if accepted else "none"
+        raise DataError(f"split {name!r}: unexpected option(s) {unexpected}; it accepts: {allowed}")
+    missing = [p.name for p in parameters if p.default is p.empty and p.name not in options]
+    if missing:
+        raise DataError(f"split {name!r} needs option(s): {', '.join(missing)}")
+    split = split_fn(dataset, **options)
+    if not split.test.scenes:
+        raise DataError(f"split {name!r} leaves the test set empty for this dataset")
+    return split
