@@ -1,0 +1,181 @@
+"""VIRDO's losses, as its public code computes them (``loss_functions.py``, ``virdo.py``).
+
+Each loss takes the trainable part of the parameters, the frozen part and one
+scene's ``SceneBatch`` and returns ``(loss, stats)``, stats a dict of named,
+already weighted terms (``loss/sdf``, ...) that sum to the loss.
+
+SDF terms (both stages), each a mean over *all* the step's query points of a
+term that is zero where it does not apply, as VIRDO's ``torch.where(...).mean()``:
+
+    loss/sdf     k_sdf    * mean(on  * |sdf|)
+    loss/inter   k_inter  * mean(off * |clip(gt, +-0.3) - clip(sdf, +-0.3)|)
+    loss/normal  k_normal * mean(on  * (1 - cos(grad_x sdf, gt normal)))
+
+(VIRDO's gradient-norm term has weight 0 in its config and is left out.)
+In the main stage the SDF is f_obj(x + d(x)) and its gradient is taken with
+respect to the query point x, as VIRDO differentiates with respect to its
+``model_in``.
+
+Regularisers:
+
+    loss/hypo   k_hypo * (mean square of every generated main-net parameter;
+                the main stage adds that of the deformation net to that of the
+                frozen object net, as VIRDO does)
+    loss/emb    k_emb  * mean(object code^2)            (pretraining)
+                k_emb  * (mean(force code^2) + mean(object code^2)
+                          + mean(contact code^2))       (main stage)
+
+Correspondence (main stage):
+
+    loss/cd     k_cd * (one_way(W, N) + one_way(N, W)), W the warped on-surface
+                points x + d(x) of the deformed scene, N the on-surface points of
+                the object's nominal scene (pytorch3d's chamfer_distance: the sum
+                of both one-way means, i.e. 2 x ``ssd_jax.chamfer.chamfer_distance``)
+    loss/disp   ||d||, the Frobenius norm of the displacements of all the
+                scene's query points (VIRDO: ``torch.norm``), unweighted.
+
+When a step uses a random subset of a scene's query points
+(``points_per_step``), every mean above is estimated without bias; ``loss/disp``
+is estimated as sqrt(M / m * sum_m ||d||^2) for m of the scene's M points, and
+the nominal cloud N is subsampled at the same rate as the deformed one, so the
+Chamfer compares clouds of like density. With every point (the ``paper``
+preset) the terms are VIRDO's exactly.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from ssd_jax.chamfer import one_way
+from ssd_jax.virdo.config import VirdoConfig
+from ssd_jax.virdo.model import Params, VirdoNetworks
+
+
+@flax.struct.dataclass
+class SceneBatch:
+    """One scene's query points for one step; padded rows have ``mask`` False.
+
+    points (N, 3) float32, sdf (N,), normals (N, 3), mask (N,) bool;
+    scene_points () float32: the scene's number of real query points M;
+    contact (C, 3), contact_mask (C,) bool, force (3,);
+    object_index () int32; nominal_points (K, 3), nominal_mask (K,) bool: the
+    object's nominal on-surface points used by the correspondence loss.
+    """
+
+    points: jax.Array
+    sdf: jax.Array
+    normals: jax.Array
+    mask: jax.Array
+    scene_points: jax.Array
+    contact: jax.Array
+    contact_mask: jax.Array
+    force: jax.Array
+    object_index: jax.Array
+    nominal_points: jax.Array
+    nominal_mask: jax.Array
+
+
+def mean_square(tree) -> jax.Array:
+    """Sum of squares of every leaf over the number of scalars (VIRDO's hypo_weight_loss)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    total = sum(jnp.sum(leaf**2) for leaf in leaves)
+    return total / sum(leaf.size for leaf in leaves)
+
+
+def value_and_point_gradient(function, points: jax.Array):
+    """(N,) values of a pointwise function and their gradients (N, 3) w.r.t. each point.
+
+    ``function`` maps (N, 3) -> (N,) with each output depending on its own row
+    only, so one vector-Jacobian product with ones gives every row's gradient.
+    """
+    values, pullback = jax.vjp(function, points)
+    (gradients,) = pullback(jnp.ones_like(values))
+    return values, gradients
+
+
+def _cosine(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
+    """Row-wise cosine similarity (N, 3), (N, 3) -> (N,), as torch.nn.functional.cosine_similarity."""
+    norms = jnp.maximum(jnp.linalg.norm(a, axis=-1), eps) * jnp.maximum(jnp.linalg.norm(b, axis=-1), eps)
+    return jnp.sum(a * b, axis=-1) / norms
+
+
+def sdf_terms(
+    pred_sdf: jax.Array, gradients: jax.Array, batch: SceneBatch, config: VirdoConfig
+) -> dict[str, jax.Array]:
+    """VIRDO's three SDF terms, weighted; see the module docstring."""
+    real = batch.mask.astype(pred_sdf.dtype)
+    on = real * (batch.sdf == 0.0)
+    off = real - on
+    count = jnp.maximum(jnp.sum(real), 1.0)
+    clip = config.sdf_clip
+    inter = jnp.abs(jnp.clip(batch.sdf, -clip, clip) - jnp.clip(pred_sdf, -clip, clip))
+    normal = 1.0 - _cosine(gradients, batch.normals)
+    return {
+        "loss/sdf": config.k_sdf * jnp.sum(on * jnp.abs(pred_sdf)) / count,
+        "loss/inter": config.k_inter * jnp.sum(off * inter) / count,
+        "loss/normal": config.k_normal * jnp.sum(on * normal) / count,
+    }
+
+
+def _total(stats: dict[str, jax.Array]) -> tuple[jax.Array, dict[str, jax.Array]]:
+    loss = sum(stats.values())
+    return loss, {**stats, "loss/total": loss}
+
+
+def pretrain_loss(
+    trainable: Params, frozen: Params, batch: SceneBatch, networks: VirdoNetworks
+) -> tuple[jax.Array, dict]:
+    """Stage 1 on a nominal scene. trainable: {'object_codes', 'object_net'}; frozen unused."""
+    del frozen
+    config = networks.config
+    object_code = trainable["object_codes"][batch.object_index]
+    weights = networks.object_weights(trainable, object_code)
+    pred_sdf, gradients = value_and_point_gradient(
+        lambda x: networks.sdf(weights, x), batch.points
+    )
+    stats = sdf_terms(pred_sdf, gradients, batch, config)
+    stats["loss/hypo"] = config.k_hypo * mean_square(weights)
+    stats["loss/emb"] = config.k_emb * jnp.mean(object_code**2)
+    return _total(stats)
+
+
+def main_loss(
+    trainable: Params, frozen: Params, batch: SceneBatch, networks: VirdoNetworks
+) -> tuple[jax.Array, dict]:
+    """Stage 2 on a deformed scene. trainable: {'force_net', 'deform_net'};
+    frozen: {'object_codes', 'object_net'} (no gradient reaches them)."""
+    config = networks.config
+    frozen = jax.lax.stop_gradient(frozen)
+    params = {**frozen, **trainable}
+    object_code = frozen["object_codes"][batch.object_index]
+    force_code, contact_code = networks.force_code(
+        params, batch.contact, batch.contact_mask, batch.force
+    )
+    object_weights = networks.object_weights(params, object_code)
+    deform_weights = networks.deform_weights(params, force_code, object_code)
+
+    def sdf_and_displacement(points):
+        sdf, displacement = networks.deformed_sdf(object_weights, deform_weights, points)
+        return sdf, displacement
+
+    (pred_sdf, displacement), pullback = jax.vjp(sdf_and_displacement, batch.points)
+    (gradients,) = pullback((jnp.ones_like(pred_sdf), jnp.zeros_like(displacement)))
+    stats = sdf_terms(pred_sdf, gradients, batch, config)
+
+    real = batch.mask
+    on = real & (batch.sdf == 0.0)
+    warped = batch.points + displacement
+    chamfer_sum = one_way(warped, batch.nominal_points, on, batch.nominal_mask) + one_way(
+        batch.nominal_points, warped, batch.nominal_mask, on
+    )
+    stats["loss/cd"] = config.k_cd * chamfer_sum
+    sq_norm = jnp.sum(jnp.where(real[:, None], displacement**2, 0.0))
+    sampled = jnp.maximum(jnp.sum(real.astype(sq_norm.dtype)), 1.0)
+    stats["loss/disp"] = jnp.sqrt(sq_norm * batch.scene_points / sampled + 1e-12)
+    stats["loss/hypo"] = config.k_hypo * (mean_square(deform_weights) + mean_square(object_weights))
+    stats["loss/emb"] = config.k_emb * (
+        jnp.mean(force_code**2) + jnp.mean(object_code**2) + jnp.mean(contact_code**2)
+    )
+    return _total(stats)
