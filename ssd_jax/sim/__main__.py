@@ -1,0 +1,69 @@
+"""Command line: simulate a dataset and write it.
+
+    python -m ssd_jax.sim --out PATH [--preset paper|small|tiny] [--seed N]
+                          [--preview DIR] [--format npz|virdo]
+
+Prints, per object, its Young's modulus and the range of its forces and
+deflections, then the wall time and peak memory of the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+
+from ssd_jax.data import save
+from ssd_jax.sim.dataset import PRESETS, simulate
+
+SUFFIXES = {"npz": (".npz",), "virdo": (".pickle", ".pkl")}
+
+
+def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m ssd_jax.sim", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, type=Path, help="output file (.npz, or .pickle for virdo)")
+    parser.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="dataset size")
+    parser.add_argument("--seed", default=0, type=int, help="random seed of load cases and sampling")
+    parser.add_argument("--preview", type=Path, help="directory for PNG pictures of every object")
+    parser.add_argument("--format", default="npz", choices=sorted(SUFFIXES), help="file format")
+    arguments = parser.parse_args(argv)
+    if arguments.out.suffix not in SUFFIXES[arguments.format]:
+        parser.error(
+            f"--out {arguments.out}: format '{arguments.format}' needs a file name ending in "
+            + " or ".join(SUFFIXES[arguments.format])
+        )
+    return arguments
+
+
+def main(argv: list[str] | None = None) -> int:
+    arguments = parse_arguments(argv)
+    start = time.perf_counter()
+    dataset, simulations = simulate(arguments.preset, arguments.seed, progress=True)
+    save(dataset, arguments.out)
+    print(f"wrote {len(dataset)} scenes of {len(simulations)} objects to {arguments.out}")
+    for sim in simulations:
+        magnitudes = [case.magnitude for case in sim.load_cases]
+        percent = 100.0 * sim.max_displacement / sim.utensil.length
+        print(
+            f"  object {sim.object_id} {sim.utensil.name:16s} length {1e3 * sim.utensil.length:5.1f} mm"
+            f"  E {sim.youngs_modulus / 1e9:5.2f} GPa"
+            f"  |F| {min(magnitudes):.2f}-{max(magnitudes):.2f} N"
+            f"  max displacement {1e3 * sim.max_displacement.min():.1f}-"
+            f"{1e3 * sim.max_displacement.max():.1f} mm ({percent.min():.1f}-{percent.max():.1f} %)"
+            f"  scale {sim.scale:.4f} m"
+        )
+    if arguments.preview is not None:
+        from ssd_jax.sim.preview import write_previews
+
+        paths = write_previews(simulations, dataset, arguments.preview)
+        print(f"wrote {len(paths)} preview pictures to {arguments.preview}")
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f"wall time {time.perf_counter() - start:.1f} s, peak memory {peak_mib:.0f} MiB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""PNG pictures of simulated objects: the nominal shape and several deformations.
+
+One figure per object (``<index>_<name>.png``), normalised coordinates:
+
+* top left: the nominal shape seen along y (x-z planform), with every load
+  case's contact centre (orange: u_y > 0, pressed from below; blue: u_y < 0);
+* the other panels: side views (z horizontal, y vertical) of four load cases
+  from the smallest to the largest force, the nominal shape in grey, the
+  deformed one coloured, its contact points in red and the force drawn as an
+  arrow (its z-y components) at the patch.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ssd_jax.data import Dataset  # noqa: E402
+from ssd_jax.sim.dataset import ObjectSimulation  # noqa: E402
+
+ARROW_LENGTH = 0.35  # normalised length of the arrow of an object's largest force
+
+
+def _shown_cases(simulation: ObjectSimulation, count: int = 4) -> list[int]:
+    """Indices of ``count`` load cases spread from the smallest to the largest force."""
+    order = np.argsort([case.magnitude for case in simulation.load_cases])
+    picks = np.unique(np.round(np.linspace(0, len(order) - 1, count)).astype(int))
+    return [int(order[p]) for p in picks]
+
+
+def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> Path:
+    """Writes the preview figure of one object to ``path`` (PNG)."""
+    nominal = simulation.states[0]
+    cases = _shown_cases(simulation)
+    figure, axes = plt.subplots(1, 1 + len(cases), figsize=(4.0 * (1 + len(cases)), 4.6))
+    top = axes[0]
+    top.scatter(nominal[:, 0], nominal[:, 2], s=0.5, c="0.5")
+    for case in simulation.load_cases:
+        centre = (np.array(simulation.utensil.planform(*case.centre_st)) - simulation.centre[[0, 2]])
+        centre = centre / simulation.scale
+        top.plot(*centre, "o", ms=4, color="tab:orange" if case.pushes_bottom_face else "tab:blue")
+    top.set(title=f"{simulation.utensil.name}: nominal, contact centres", xlabel="x", ylabel="z")
+    top.set_aspect("equal")
+    largest = max(case.magnitude for case in simulation.load_cases)
+    for axis, index in zip(axes[1:], cases):
+        case = simulation.load_cases[index]
+        state = simulation.states[1 + index]
+        scene = dataset.scene(simulation.object_id, case.deform_id)
+        axis.scatter(nominal[:, 2], nominal[:, 1], s=0.5, c="0.75")
+        axis.scatter(state[:, 2], state[:, 1], s=0.5, c="tab:green")
+        axis.scatter(scene.contact[:, 2], scene.contact[:, 1], s=3, c="red")
+        anchor = scene.contact.mean(axis=0)
+        arrow = case.force / largest * ARROW_LENGTH
+        start = anchor - arrow  # the arrow ends at the patch: the force pushes into the surface
+        axis.annotate(
+            "", xy=(anchor[2], anchor[1]), xytext=(start[2], start[1]),
+            arrowprops=dict(arrowstyle="->", color="red", lw=1.5),
+        )
+        percent = 100.0 * simulation.max_displacement[index] / simulation.utensil.length
+        axis.set(
+            title=f"deformation {case.deform_id}: |F| = {case.magnitude:.2f} N\n"
+            f"max displacement {1e3 * simulation.max_displacement[index]:.1f} mm ({percent:.1f} %)",
+            xlabel="z", ylabel="y", xlim=(-1, 1), ylim=(-0.6, 0.6),
+        )
+        axis.set_aspect("equal")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def write_previews(
+    simulations: tuple[ObjectSimulation, ...], dataset: Dataset, directory: str | Path
+) -> list[Path]:
+    """One PNG per object in ``directory``; returns their paths."""
+    directory = Path(directory)
+    return [
+        plot_object(sim, dataset, directory / f"{sim.object_id}_{sim.utensil.name}.png")
+        for sim in simulations
+    ]
