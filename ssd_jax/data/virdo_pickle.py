@@ -172,10 +172,25 @@ def _fits_storage(storage_size: int, offset: int, size: tuple, stride: tuple) ->
     return offset + sum((n - 1) * s for n, s in zip(size, stride)) < storage_size
 
 
-def _torch_load(path: Path, torch) -> Any:
-    """A torch.save file, read with torch's restricted unpickler only."""
+NUMERIC_DTYPE_CODES = "?bhilqBHILQefd"  # bool, signed and unsigned ints, floats
+
+
+def _numpy_scalar_function():
+    """The function numpy scalars pickle through (numpy._core in numpy 2, numpy.core before)."""
     try:
-        return torch.load(path, weights_only=True, map_location="cpu")
+        from numpy._core.multiarray import scalar
+    except ImportError:
+        from numpy.core.multiarray import scalar
+    return scalar
+
+
+def _torch_load(path: Path, torch) -> Any:
+    """A torch.save file, read with torch's restricted unpickler only (plus numeric numpy scalars)."""
+    numpy_scalars = [_numpy_scalar_function(), np.dtype]
+    numpy_scalars += [type(np.dtype(code)) for code in NUMERIC_DTYPE_CODES]
+    try:
+        with torch.serialization.safe_globals(numpy_scalars):
+            return torch.load(path, weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as error:
         raise _refusal(path, f"content of a torch.save file ({error})") from None
 
