@@ -119,7 +119,7 @@ class ElasticBody:
 
         @LinearForm
         def uniform_traction(v, w):
-            return sum(traction[axis] * v.value[axis] for axis in range(3))
+            return sum(traction[axis] * v[axis] for axis in range(3))
 
         return asm(uniform_traction, facet_basis)
 
