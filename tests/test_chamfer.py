@@ -9,7 +9,6 @@ import functools
 import hypothesis.extra.numpy as hnp
 import hypothesis.strategies as st
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -47,7 +46,9 @@ batched_chamfer = jax.jit(jax.vmap(chamfer.chamfer_distance))
 @given(clouds(NUM_A), clouds(NUM_B))
 def test_equals_brute_force_reference(a, b):
     np.testing.assert_allclose(float(one_way(a, b)), brute_one_way(a, b), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(float(chamfer_distance(a, b)), brute_chamfer(a, b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        float(chamfer_distance(a, b)), brute_chamfer(a, b), rtol=1e-5, atol=1e-6
+    )
 
 
 @SETTINGS
@@ -71,8 +72,10 @@ def test_permutation_invariant(a, b, random):
     random.shuffle(a_order)
     random.shuffle(b_order)
     np.testing.assert_allclose(
-        float(chamfer_distance(a[a_order], b[b_order])), float(chamfer_distance(a, b)),
-        rtol=1e-5, atol=1e-7,
+        float(chamfer_distance(a[a_order], b[b_order])),
+        float(chamfer_distance(a, b)),
+        rtol=1e-5,
+        atol=1e-7,
     )
 
 
@@ -80,8 +83,10 @@ def test_permutation_invariant(a, b, random):
 @given(clouds(NUM_A), clouds(NUM_B), hnp.arrays(np.float32, (3,), elements=coordinates))
 def test_translation_invariant(a, b, shift):
     np.testing.assert_allclose(
-        float(chamfer_distance(a + shift, b + shift)), float(chamfer_distance(a, b)),
-        rtol=1e-4, atol=1e-5,
+        float(chamfer_distance(a + shift, b + shift)),
+        float(chamfer_distance(a, b)),
+        rtol=1e-4,
+        atol=1e-5,
     )
 
 
@@ -90,8 +95,10 @@ def test_translation_invariant(a, b, shift):
 def test_scales_with_square_of_scale(a, b, scale):
     scale = np.float32(scale)
     np.testing.assert_allclose(
-        float(chamfer_distance(scale * a, scale * b)), scale**2 * float(chamfer_distance(a, b)),
-        rtol=1e-4, atol=1e-7,
+        float(chamfer_distance(scale * a, scale * b)),
+        scale**2 * float(chamfer_distance(a, b)),
+        rtol=1e-4,
+        atol=1e-7,
     )
 
 
@@ -124,7 +131,9 @@ def test_gradient_matches_analytic_nearest_neighbour_gradient():
     expected_a = 2.0 * (a - b[nearest]) / NUM_A
     expected_b = np.zeros_like(b)
     np.add.at(expected_b, nearest, -expected_a)
-    grad_a, grad_b = jax.grad(chamfer.one_way, argnums=(0, 1))(a.astype(np.float32), b.astype(np.float32))
+    grad_a, grad_b = jax.grad(chamfer.one_way, argnums=(0, 1))(
+        a.astype(np.float32), b.astype(np.float32)
+    )
     np.testing.assert_allclose(grad_a, expected_a, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(grad_b, expected_b, rtol=1e-5, atol=1e-6)
 
@@ -136,7 +145,10 @@ masks = hnp.arrays(bool, (NUM_B,), elements=st.booleans()).filter(np.any)
 @given(clouds(NUM_B), clouds(NUM_B), masks, masks)
 def test_masked_equals_reference_on_real_points(a, b, a_mask, b_mask):
     np.testing.assert_allclose(
-        float(one_way(a, b, a_mask, b_mask)), brute_one_way(a, b, a_mask, b_mask), rtol=1e-5, atol=1e-6
+        float(one_way(a, b, a_mask, b_mask)),
+        brute_one_way(a, b, a_mask, b_mask),
+        rtol=1e-5,
+        atol=1e-6,
     )
 
 

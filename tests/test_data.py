@@ -1,4 +1,4 @@
-"""Scene/Dataset validation and the native .npz format: clear errors, exact round trip, safe files."""
+"""Scene/Dataset validation and the native .npz format: clear errors, exact round trip, safety."""
 
 import os
 import re
@@ -42,7 +42,9 @@ def test_wrong_shape_names_scene_and_field(deformed_scene, field):
 def test_non_finite_values_name_scene_and_field(deformed_scene, field, bad_value):
     value = getattr(deformed_scene, field).copy()
     value.flat[1] = bad_value
-    with pytest.raises(DataError, match=rf"object 1, deformation 7: field '{field}' holds 1 NaN/inf"):
+    with pytest.raises(
+        DataError, match=rf"object 1, deformation 7: field '{field}' holds 1 NaN/inf"
+    ):
         deformed_scene.replace(**{field: value})
 
 
@@ -89,7 +91,9 @@ def test_duplicate_scene_ids(deformed_scene, nominal_scene):
 
 def test_duplicate_deformation_id_across_objects(deformed_scene):
     other_object = make_sphere_scene(2, 7, np.array([1.0, 0.0, 0.0]), np.random.default_rng(2))
-    with pytest.raises(DataError, match=r"duplicate deformation id 7, used by object 1 and object 2"):
+    with pytest.raises(
+        DataError, match=r"duplicate deformation id 7, used by object 1 and object 2"
+    ):
         Dataset((deformed_scene, other_object))
 
 

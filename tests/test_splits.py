@@ -1,10 +1,9 @@
-"""Splits on a hand-built dataset (3 objects x 8 deformations): counts, disjointness, which forces."""
+"""Splits of a hand-built dataset (3 objects x 8 deformations): counts, partition, which forces."""
 
 import numpy as np
 import pytest
 
-from ssd_jax.data import DataError
-from ssd_jax.data import splits
+from ssd_jax.data import DataError, splits
 from tests.helpers import make_dataset, make_sphere_scene
 
 NUM_OBJECTS, NUM_DEFORMATIONS = 3, 8
@@ -57,14 +56,18 @@ def brute_force_ranked(dataset, object_id) -> list:
     return [deformed[i].deform_id for i in np.argsort(magnitudes, kind="stable")]
 
 
-@pytest.mark.parametrize(("name", "num_withheld"), [("lowest", 5), ("highest", 5), ("lowest", 2), ("highest", 8)])
+@pytest.mark.parametrize(
+    ("name", "num_withheld"), [("lowest", 5), ("highest", 5), ("lowest", 2), ("highest", 8)]
+)
 def test_magnitude_splits_withhold_the_extreme_forces(dataset, name, num_withheld):
     split = splits.make(name, dataset, num_withheld=num_withheld)
     assert len(split.test) == NUM_OBJECTS * num_withheld
     assert len(split.train) == NUM_OBJECTS * (1 + NUM_DEFORMATIONS - num_withheld)
     for object_id in range(NUM_OBJECTS):
         ranked = brute_force_ranked(dataset, object_id)
-        expected = ranked[:num_withheld] if name == "lowest" else ranked[len(ranked) - num_withheld:]
+        expected = (
+            ranked[:num_withheld] if name == "lowest" else ranked[len(ranked) - num_withheld :]
+        )
         assert deformation_ids(split.test, object_id) == set(expected)
 
 
@@ -114,7 +117,9 @@ def test_k_deformed_keeps_k_deformations_of_target(dataset, k):
 
 
 def test_k_deformed_is_deterministic_per_seed_and_seeds_differ(dataset):
-    kept = lambda seed: frozenset(keys(splits.make("k_deformed", dataset, k=2, seed=seed).train))  # noqa: E731
+    def kept(seed):
+        return frozenset(keys(splits.make("k_deformed", dataset, k=2, seed=seed).train))
+
     assert kept(4) == kept(4)
     assert len({kept(seed) for seed in range(6)}) > 1
 
@@ -128,13 +133,25 @@ def test_make_leaves_the_dataset_unchanged(dataset):
 @pytest.mark.parametrize(
     ("name", "options", "message"),
     [
-        ("forces", {}, r"unknown split 'forces'; valid splits: known, random, lowest, highest, direction"),
+        (
+            "forces",
+            {},
+            r"unknown split 'forces'; valid splits: known, random, lowest, highest, direction",
+        ),
         ("k_deformed", {"k": NUM_DEFORMATIONS}, r"k = 8 must be smaller than the 8 deformations"),
         ("k_deformed", {"k": -1}, r"option 'k' must be an int >= 0"),
         ("k_deformed", {}, r"needs option\(s\): k"),
-        ("no_deformed", {"target": 7}, r"unknown target object 7; the dataset has objects \[0, 1, 2\]"),
+        (
+            "no_deformed",
+            {"target": 7},
+            r"unknown target object 7; the dataset has objects \[0, 1, 2\]",
+        ),
         ("k_deformed", {"k": 1, "target": True}, r"option 'target' must be an object id"),
-        ("lowest", {"num_withheld": 9}, r"object 0 has 8 deformations, fewer than the 9 to withhold"),
+        (
+            "lowest",
+            {"num_withheld": 9},
+            r"object 0 has 8 deformations, fewer than the 9 to withhold",
+        ),
         ("random", {"num_withheld": 0}, r"option 'num_withheld' must be an int >= 1"),
         ("lowest", {"seed": 1}, r"unexpected option\(s\) \['seed'\]; it accepts: num_withheld"),
         ("direction", {"target": 1}, r"unexpected option\(s\) \['target'\]; it accepts: none"),

@@ -9,8 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from ssd_jax.data import DataError, load, save
-from ssd_jax.data import virdo_pickle
+from ssd_jax.data import DataError, load, save, virdo_pickle
 from tests.helpers import make_dataset
 
 torch = pytest.importorskip("torch")
@@ -56,7 +55,10 @@ def test_written_tensors_have_the_dtypes_virdo_accepts(tmp_path):
     assert nominal["gt"].dtype == torch.float64 and tuple(nominal["gt"].shape) == (1, num_points, 1)
     assert isinstance(nominal["scale"], float)
     assert deformed["contact"].dtype == torch.float64 and deformed["contact"].shape[0] == 1
-    assert deformed["reaction"].dtype == torch.float64 and tuple(deformed["reaction"].shape) == (1, 3)
+    assert deformed["reaction"].dtype == torch.float64 and tuple(deformed["reaction"].shape) == (
+        1,
+        3,
+    )
     np.testing.assert_array_equal(deformed["reaction"].numpy()[0], dataset.scene(0, 1).force)
 
 
@@ -106,7 +108,9 @@ def test_reads_hand_made_virdo_pickle(tmp_path, protocol):
     assert dataset.nominal(0).contact.shape == (0, 3) and not np.any(dataset.nominal(0).force)
     with_test = virdo_pickle.load_virdo(path, include_test=True)
     test_points = data["test"][1][48]["coords"].numpy()[0].astype(np.float32)
-    np.testing.assert_array_equal(with_test.scene(1, 48).points, np.concatenate([scene.points, test_points]))
+    np.testing.assert_array_equal(
+        with_test.scene(1, 48).points, np.concatenate([scene.points, test_points])
+    )
     assert with_test.scene(1, 48).surface.shape == (50, 3)
 
 
@@ -188,8 +192,14 @@ def write_pickle(path, data):
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (lambda d: d["train"][1][48].pop("reaction"), r"train, object 1, deformation 48: missing field 'reaction'"),
-        (lambda d: d["train"][0]["nominal"].pop("gt"), r"train, object 0, nominal: missing field 'gt'"),
+        (
+            lambda d: d["train"][1][48].pop("reaction"),
+            r"train, object 1, deformation 48: missing field 'reaction'",
+        ),
+        (
+            lambda d: d["train"][0]["nominal"].pop("gt"),
+            r"train, object 0, nominal: missing field 'gt'",
+        ),
         (
             lambda d: d["train"][0][5].update(coords=torch.zeros(1, 50, 2)),
             r"train, object 0, deformation 5: field 'coords' has shape \(50, 2\)",

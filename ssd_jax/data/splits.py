@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -104,7 +104,7 @@ def lowest(dataset: Dataset, num_withheld: int = DEFAULT_NUM_WITHHELD) -> Split:
 def highest(dataset: Dataset, num_withheld: int = DEFAULT_NUM_WITHHELD) -> Split:
     """Withholds the ``num_withheld`` largest-magnitude forces of each object."""
     return _withheld_per_object(
-        dataset, num_withheld, lambda d: sorted(d, key=_force_magnitude)[len(d) - num_withheld:]
+        dataset, num_withheld, lambda d: sorted(d, key=_force_magnitude)[len(d) - num_withheld :]
     )
 
 
@@ -117,7 +117,9 @@ def _target_deformations(dataset: Dataset, target) -> list[Scene]:
     if isinstance(target, bool) or not isinstance(target, (int, np.integer)):
         raise DataError(f"split option 'target' must be an object id (int), got {target!r}")
     if target not in dataset.object_ids:
-        raise DataError(f"unknown target object {target}; the dataset has objects {list(dataset.object_ids)}")
+        raise DataError(
+            f"unknown target object {target}; the dataset has objects {list(dataset.object_ids)}"
+        )
     deformed = _deformed_by_id(dataset, int(target))
     if not deformed:
         raise DataError(f"target object {target} has no deformations to test")
@@ -130,7 +132,7 @@ def no_deformed(dataset: Dataset, target: int = DEFAULT_TARGET) -> Split:
 
 
 def k_deformed(dataset: Dataset, k: int, target: int = DEFAULT_TARGET, seed: int = 0) -> Split:
-    """As ``no_deformed``, with ``k`` deformations of ``target`` (drawn by ``seed``) kept in train."""
+    """As ``no_deformed``, but ``k`` deformations of ``target`` (drawn by ``seed``) train."""
     deformed = _target_deformations(dataset, target)
     k = _check_count("k", k, 0)
     if k >= len(deformed):
@@ -156,7 +158,7 @@ NAMES = tuple(_SPLITS)
 
 
 def make(name: str, dataset: Dataset, **options) -> Split:
-    """The split ``name`` of ``dataset``; DataError for unknown names or options, or impossible ones.
+    """The split ``name`` of ``dataset``; DataError for unknown names, options or impossible ones.
 
     Options per split: random (num_withheld, seed), lowest/highest
     (num_withheld), no_deformed (target), k_deformed (k, target, seed).

@@ -130,7 +130,9 @@ class _TensorOnlyUnpickler(pickle.Unpickler):
         plain = (
             isinstance(storage, torch.storage.TypedStorage)
             and isinstance(offset, int)
-            and all(isinstance(v, tuple) and all(isinstance(i, int) for i in v) for v in (size, stride))
+            and all(
+                isinstance(v, tuple) and all(isinstance(i, int) for i in v) for v in (size, stride)
+            )
             and not hooks
             and not metadata
         )
@@ -155,7 +157,11 @@ class _TensorOnlyUnpickler(pickle.Unpickler):
         return dtype
 
     def _numpy_scalar(self, dtype, data: bytes):
-        if not isinstance(dtype, np.dtype) or dtype.kind not in "biuf" or not isinstance(data, bytes):
+        if (
+            not isinstance(dtype, np.dtype)
+            or dtype.kind not in "biuf"
+            or not isinstance(data, bytes)
+        ):
             raise _refusal(self._path, "a non-numeric numpy scalar")
         return np.frombuffer(data, dtype=dtype, count=1)[0]
 
@@ -185,7 +191,7 @@ def _numpy_scalar_function():
 
 
 def _torch_load(path: Path, torch) -> Any:
-    """A torch.save file, read with torch's restricted unpickler only (plus numeric numpy scalars)."""
+    """A torch.save file, read with torch's restricted unpickler (plus numeric numpy scalars)."""
     numpy_scalars = [_numpy_scalar_function(), np.dtype]
     numpy_scalars += [type(np.dtype(code)) for code in NUMERIC_DTYPE_CODES]
     try:
@@ -210,8 +216,10 @@ def _read_pickle(path: Path) -> Any:
         raise
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
-    except Exception as error:  # truncated or malformed streams raise many kinds of error
-        raise DataError(f"{path}: not a readable pickle ({type(error).__name__}: {error})") from None
+    except Exception as error:  # noqa: BLE001 - malformed streams raise many kinds of error
+        raise DataError(
+            f"{path}: not a readable pickle ({type(error).__name__}: {error})"
+        ) from None
 
 
 def _to_numpy(value, torch) -> np.ndarray | None:
@@ -239,9 +247,15 @@ def _field(entry: dict, name: str, where: str, torch, columns: int | None) -> np
         array = array[0][:, None]
     elif array.ndim == 1 and columns is None:
         array = array[:, None]
-    if array.ndim != 2 or (columns is not None and array.shape[1] != columns) or array.shape[1] == 0:
+    if (
+        array.ndim != 2
+        or (columns is not None and array.shape[1] != columns)
+        or array.shape[1] == 0
+    ):
         expected = "(1, N, k)" if columns is None else f"(1, N, {columns})"
-        raise DataError(f"{where}: field '{name}' has shape {tuple(array.shape)}, expected {expected}")
+        raise DataError(
+            f"{where}: field '{name}' has shape {tuple(array.shape)}, expected {expected}"
+        )
     return array[:, 0] if columns is None else array
 
 
@@ -294,8 +308,8 @@ def _scene(object_id: int, deform_key, entries: list[tuple[str, dict]], path: Pa
         normals.append(_field(entry, "normals", where, torch, 3))
         if len(sdf[-1]) != len(points[-1]) or len(normals[-1]) != len(points[-1]):
             raise DataError(
-                f"{where}: fields 'coords', 'gt', 'normals' have {len(points[-1])}, {len(sdf[-1])}, "
-                f"{len(normals[-1])} points"
+                f"{where}: fields 'coords', 'gt', 'normals' have "
+                f"{len(points[-1])}, {len(sdf[-1])}, {len(normals[-1])} points"
             )
     first_split, first = entries[0]
     where = f"{path}: {first_split}, {label}"
@@ -350,13 +364,23 @@ def load_virdo(path: str | os.PathLike, include_test: bool = False) -> Dataset:
         raise DataError(f"{path}: expected a dict with keys {list(splits)}, got {_describe(data)}")
     for split in splits:
         if not isinstance(data[split], dict):
-            raise DataError(f"{path}: '{split}' is a {type(data[split]).__name__}, not a dict of objects")
+            raise DataError(
+                f"{path}: '{split}' is a {type(data[split]).__name__}, not a dict of objects"
+            )
     keys = []
     for object_id, scenes in data["train"].items():
-        if isinstance(object_id, bool) or not isinstance(object_id, int) or not isinstance(scenes, dict):
-            raise DataError(f"{path}: train: object key {object_id!r} must be an int mapping to a dict")
+        if (
+            isinstance(object_id, bool)
+            or not isinstance(object_id, int)
+            or not isinstance(scenes, dict)
+        ):
+            raise DataError(
+                f"{path}: train: object key {object_id!r} must be an int mapping to a dict"
+            )
         for deform_key in scenes:
-            if deform_key != NOMINAL_KEY and (isinstance(deform_key, bool) or not isinstance(deform_key, int)):
+            if deform_key != NOMINAL_KEY and (
+                isinstance(deform_key, bool) or not isinstance(deform_key, int)
+            ):
                 raise DataError(
                     f"{path}: train, object {object_id}: deformation key {deform_key!r} must be "
                     f"an int or '{NOMINAL_KEY}'"
@@ -401,7 +425,7 @@ def _scene_entry(scene: Scene, torch) -> dict:
 
 
 def save_virdo(dataset: Dataset, path: str | os.PathLike) -> Path:
-    """Writes ``dataset`` in VIRDO's pickle layout atomically (temp file + rename); returns the path.
+    """Writes ``dataset`` in VIRDO's layout atomically (temp file + rename); returns the path.
 
     ``train`` and ``test`` are the same scenes. ``surface``, ``closest`` and
     ``object_names`` are not stored (the layout has no place for them).
