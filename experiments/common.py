@@ -1,0 +1,363 @@
+"""The harness every experiment shares: options, data, and split → fit → reconstruct → evaluate → write.
+
+An experiment module only says which split(s) it builds and how its table
+looks; everything else is here:
+
+* ``add_common_options`` / ``settings_from_args``: the options of DESIGN.md
+  ("Experiments"): ``--method ssd|virdo|all``, ``--preset paper|cpu|smoke``,
+  ``--data PATH``, ``--out DIR``, ``--seed``, ``--fresh``.
+* ``ExperimentPreset``: what a preset means to the harness (which simulator
+  data is the default, how many forces a split withholds, how many points
+  the metric samples). The training budget itself is the method's preset of
+  the same name.
+* ``run_split``: for each method, ``fit`` on the split's train scenes (run
+  directory ``<out>/runs/<method>``, reused or resumed unless ``--fresh``),
+  ``reconstruct`` every test scene, evaluate Chamfer x 1e3 per scene, and
+  write ``metrics.json``, ``table.md``, ``figures/`` and ``meshes/``.
+
+Methods are looked up by name (``ssd_jax.<name>``) and imported only when
+asked for, so one method runs while the other is absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import importlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ssd_jax.data import Dataset, Scene, load
+from ssd_jax.methods import ReconstructionFailure, TrainedModel
+
+METHODS = ("ssd", "virdo")
+METHOD_CHOICES = METHODS + ("all",)
+UNITS = "chamfer x 1e3"
+RESULTS_ROOT = Path("results")
+EVAL_SEED = 0  # the metric's sampling seed: fixed, independent of the training seed
+RECONSTRUCT_CHUNK = 16  # scenes per reconstruct call (one progress-bar step)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentPreset:
+    """What a preset name means to the harness; the method's preset of the same name trains."""
+
+    name: str  # also the preset passed to each method's fit
+    data_preset: str  # simulator preset of the default data (ssd_jax.sim.default_dataset_path)
+    num_withheld: int  # forces withheld per object by the random/lowest/highest splits
+    eval_points: int  # points sampled from each reconstructed mesh for the Chamfer distance
+    figure_scenes: int  # test scenes drawn from three angles in figures/
+    target: int  # default target object of object_gen (the paper's is object 2)
+    render_repeats: int  # timed repeats of one reconstruction in efficiency
+
+
+EXPERIMENT_PRESETS = {
+    "paper": ExperimentPreset("paper", "paper", 5, 10_000, 3, 2, 20),
+    "cpu": ExperimentPreset("cpu", "paper", 5, 10_000, 3, 2, 20),
+    # The simulator's tiny data has 2 objects x 4 deformations: withhold one force, target object 1.
+    "smoke": ExperimentPreset("smoke", "tiny", 1, 500, 2, 1, 3),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """The resolved common options of one experiment run."""
+
+    methods: tuple[str, ...]
+    preset: ExperimentPreset
+    data_path: Path | None  # None only where the caller asked not to resolve the default
+    seed: int
+    fresh: bool
+    progress: bool
+
+
+def add_common_options(parser: argparse.ArgumentParser) -> None:
+    """Adds DESIGN.md's common options (and ``--quiet``) to ``parser``."""
+    parser.add_argument("--method", choices=METHOD_CHOICES, default="ssd",
+                        help="method to train and evaluate; 'all' = ssd and virdo")
+    parser.add_argument("--preset", choices=tuple(EXPERIMENT_PRESETS), default="cpu",
+                        help="training budget: 'paper' (published schedule), 'cpu' (default, "
+                             "minutes on a CPU), 'smoke' (seconds, tiny data, for tests)")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="dataset (.npz or VIRDO .pickle/.pkl); default: the simulator's "
+                             "dataset for the preset, generated and cached on first use")
+    parser.add_argument("--out", type=Path, default=None, help="output directory")
+    parser.add_argument("--seed", type=int, default=0, help="seed of training and random splits")
+    parser.add_argument("--fresh", action="store_true",
+                        help="retrain from scratch instead of reusing or resuming a checkpoint")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def settings_from_args(args: argparse.Namespace, resolve_data: bool = True) -> Settings:
+    """Resolves the parsed common options.
+
+    Without ``--data`` the preset's simulator dataset is the data, generated
+    here if not cached yet; ``resolve_data=False`` leaves it None instead.
+    """
+    preset = EXPERIMENT_PRESETS[args.preset]
+    if args.data is not None:
+        data_path = Path(args.data)
+    else:
+        data_path = default_data_path(preset) if resolve_data else None
+    return Settings(
+        methods=method_names(args.method),
+        preset=preset,
+        data_path=data_path,
+        seed=args.seed,
+        fresh=args.fresh,
+        progress=not args.quiet,
+    )
+
+
+def method_names(choice: str) -> tuple[str, ...]:
+    """``'all'`` → every method, otherwise the one named."""
+    if choice == "all":
+        return METHODS
+    if choice not in METHODS:
+        raise ValueError(f"unknown method {choice!r}; choose one of {', '.join(METHOD_CHOICES)}")
+    return (choice,)
+
+
+def load_method(name: str):
+    """The method package ``ssd_jax.<name>`` (exporting ``fit`` and ``reconstruct``)."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
+    try:
+        module = importlib.import_module(f"ssd_jax.{name}")
+    except ModuleNotFoundError as error:
+        if error.name is not None and error.name.startswith(f"ssd_jax.{name}"):
+            raise SystemExit(f"method '{name}': package ssd_jax.{name} is not available") from None
+        raise
+    for function in ("fit", "reconstruct"):
+        if not callable(getattr(module, function, None)):
+            raise SystemExit(f"method '{name}': ssd_jax.{name} does not export {function}()")
+    return module
+
+
+def default_data_path(preset: ExperimentPreset) -> Path:
+    """The simulator's cached dataset for the preset, generated on first use."""
+    from ssd_jax import sim
+
+    return Path(sim.default_dataset_path(preset.data_preset))
+
+
+def load_dataset(path: Path) -> Dataset:
+    """Reads the dataset at ``path``, with an error naming the path if it is missing."""
+    if not Path(path).exists():
+        raise SystemExit(f"dataset {path} does not exist")
+    return load(path)
+
+
+def make_split(name: str, dataset: Dataset, **options):
+    """``ssd_jax.data.splits.make(name, dataset, **options)``: the only way splits are built."""
+    from ssd_jax.data import splits
+
+    return splits.make(name, dataset, **options)
+
+
+def scene_name(object_id: int, deform_id: int | None) -> str:
+    """File-name stem of a scene: ``obj2_def48`` or ``obj2_nominal``."""
+    return f"obj{object_id}_nominal" if deform_id is None else f"obj{object_id}_def{deform_id}"
+
+
+def summarise(cds: Sequence[float]) -> tuple[float | None, float | None]:
+    """(mean, population std) of the per-scene distances; (None, None) if there are none."""
+    if len(cds) == 0:
+        return None, None
+    values = np.asarray(cds, dtype=np.float64)
+    return float(values.mean()), float(values.std())
+
+
+def group_summary(per_scene: list[dict], failures: list[dict], keep: Callable[[dict], bool]) -> dict:
+    """cd_mean, cd_std and counts over the scenes (and failures) that ``keep`` selects."""
+    chosen = [entry for entry in per_scene if keep(entry)]
+    failed = [entry for entry in failures if keep(entry)]
+    mean, std = summarise([entry["cd"] for entry in chosen])
+    return {"cd_mean": mean, "cd_std": std, "num_scenes": len(chosen) + len(failed),
+            "num_failures": len(failed)}
+
+
+SCENE_GROUPS = {
+    "nominal": lambda entry: entry["deform_id"] is None,
+    "deformed": lambda entry: entry["deform_id"] is not None,
+}
+
+
+def now_iso() -> str:
+    """The current UTC time, ISO 8601, to the second."""
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def write_json(document: dict, path: Path) -> None:
+    """Writes ``document`` as indented JSON, atomically (temporary file, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
+    os.replace(temporary, path)
+
+
+def evaluate_scene(mesh, scene: Scene, num_points: int) -> float | ReconstructionFailure:
+    """Chamfer x 1e3 of one reconstruction, or a failure if the mesh cannot be measured."""
+    from ssd_jax.evaluate import chamfer_x1e3
+
+    if len(mesh.faces) == 0 or not mesh.area > 0.0:
+        return ReconstructionFailure(scene.object_id, scene.deform_id, "empty mesh (no surface area)")
+    cd = float(chamfer_x1e3(mesh, scene, num_points=num_points, seed=EVAL_SEED))
+    if not math.isfinite(cd):
+        return ReconstructionFailure(scene.object_id, scene.deform_id,
+                                     f"non-finite Chamfer distance ({cd})")
+    return cd
+
+
+def reconstruct_all(module, model: TrainedModel, scenes: Sequence[Scene], progress: bool) -> list:
+    """``module.reconstruct`` over every scene, in chunks so a progress bar can follow."""
+    outputs: list = []
+    with tqdm(total=len(scenes), desc=f"reconstruct {model.method}", unit="scene",
+              disable=not progress) as bar:
+        for start in range(0, len(scenes), RECONSTRUCT_CHUNK):
+            chunk = list(scenes[start:start + RECONSTRUCT_CHUNK])
+            result = list(module.reconstruct(model, chunk))
+            if len(result) != len(chunk):
+                raise RuntimeError(f"{model.method}.reconstruct returned {len(result)} results "
+                                   f"for {len(chunk)} scenes")
+            outputs.extend(result)
+            bar.update(len(chunk))
+    return outputs
+
+
+@dataclasses.dataclass
+class MethodRun:
+    """One method's outcome on one split: its metrics entry and its meshes by scene key."""
+
+    metrics: dict
+    meshes: dict  # (object_id, deform_id) -> trimesh.Trimesh, successful scenes only
+
+
+def run_method(name: str, split, settings: Settings, out_dir: Path,
+               groups: Iterable[str] = ()) -> MethodRun:
+    """Fits, reconstructs, evaluates and exports one method; returns its ``metrics.json`` entry."""
+    module = load_method(name)
+    run_dir = out_dir / "runs" / name
+    started = time.perf_counter()
+    model = module.fit(split.train, run_dir, preset=settings.preset.name, seed=settings.seed,
+                       fresh=settings.fresh, progress=settings.progress)
+    fit_wall = time.perf_counter() - started
+
+    test_scenes = list(split.test.scenes)
+    started = time.perf_counter()
+    outputs = reconstruct_all(module, model, test_scenes, settings.progress)
+    reconstruct_wall = time.perf_counter() - started
+
+    started = time.perf_counter()
+    per_scene, failures, meshes = [], [], {}
+    mesh_dir = out_dir / "meshes" / name
+    mesh_dir.mkdir(parents=True, exist_ok=True)
+    for scene, output in tqdm(list(zip(test_scenes, outputs)), desc=f"evaluate {name}",
+                              unit="scene", disable=not settings.progress):
+        key = {"object_id": scene.object_id, "deform_id": scene.deform_id}
+        result = output if isinstance(output, ReconstructionFailure) else evaluate_scene(
+            output, scene, settings.preset.eval_points)
+        if isinstance(result, ReconstructionFailure):
+            failures.append({**key, "reason": result.reason})
+            continue
+        mesh_path = mesh_dir / f"{scene_name(*scene.key)}.ply"
+        output.export(mesh_path)
+        per_scene.append({**key, "cd": result, "watertight": bool(output.is_watertight),
+                          "mesh": str(mesh_path.relative_to(out_dir))})
+        meshes[scene.key] = output
+    evaluate_wall = time.perf_counter() - started
+
+    mean, std = summarise([entry["cd"] for entry in per_scene])
+    metrics = {
+        "cd_mean": mean,
+        "cd_std": std,
+        "per_scene": per_scene,
+        "failures": failures,
+        "num_failures": len(failures),
+        "num_test_scenes": len(test_scenes),
+        "params": int(model.num_params),
+        "train_seconds": float(model.train_seconds),
+        "epochs": int(model.epochs),
+        "preset": settings.preset.name,
+        "run_dir": str(run_dir.relative_to(out_dir)),  # relative to the metrics.json folder
+        "wall_seconds": {"fit": fit_wall, "reconstruct": reconstruct_wall,
+                         "evaluate": evaluate_wall},
+    }
+    for group in groups:
+        metrics[group] = group_summary(per_scene, failures, SCENE_GROUPS[group])
+    return MethodRun(metrics, meshes)
+
+
+def run_split(experiment: str, split_name: str, split, settings: Settings, out_dir: Path,
+              options: dict, render_table: Callable[[dict], str],
+              groups: Iterable[str] = ()) -> dict:
+    """Runs every method of ``settings`` on ``split`` and writes the run's files to ``out_dir``.
+
+    Args:
+      experiment: module name, e.g. "force_gen".
+      split_name: the name given to ``splits.make``.
+      split: its ``Split(train, test)``.
+      out_dir: receives metrics.json, table.md, figures/, meshes/, runs/<method>/.
+      options: the split's options, recorded (e.g. {"num_withheld": 5}).
+      render_table: metrics document -> markdown of the paper's table.
+      groups: scene groups reported apart (Table I: "nominal", "deformed").
+
+    Returns:
+      The metrics document written to ``out_dir/metrics.json``.
+    """
+    from experiments import figures
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    started_at, started = now_iso(), time.perf_counter()
+    runs = {name: run_method(name, split, settings, out_dir, groups) for name in settings.methods}
+    scenes = list(split.test.scenes)
+    figure_paths = figures.write_run_figures(
+        out_dir / "figures", scenes, {name: run.meshes for name, run in runs.items()},
+        {name: run.metrics for name, run in runs.items()}, settings.preset.figure_scenes)
+    document = {
+        "experiment": experiment,
+        "split": split_name,
+        "units": UNITS,
+        "options": options,
+        "methods": {name: run.metrics for name, run in runs.items()},
+        "preset": settings.preset.name,
+        "seed": settings.seed,
+        "data": str(Path(settings.data_path).resolve()),
+        "eval": {"num_points": settings.preset.eval_points, "seed": EVAL_SEED,
+                 "std": "population (ddof=0) over successful test scenes"},
+        "num_train_scenes": len(split.train.scenes),
+        "num_test_scenes": len(scenes),
+        "figures": [str(path.relative_to(out_dir)) for path in figure_paths],
+        "started": started_at,
+        "finished": now_iso(),
+        "wall_seconds": time.perf_counter() - started,
+    }
+    write_json(document, out_dir / "metrics.json")
+    (out_dir / "table.md").write_text(render_table(document))
+    return document
+
+
+def print_summary(document: dict, out_dir: Path) -> None:
+    """One line per method: mean ± std, failures, wall time; then where the files are."""
+    for name, entry in document["methods"].items():
+        mean, std = entry["cd_mean"], entry["cd_std"]
+        cd = "no successful scene" if mean is None else f"CD x1e3 {mean:.4g} ± {std:.4g}"
+        print(f"{document['experiment']} {document['split']} {name}: {cd}, "
+              f"{entry['num_failures']} failure(s) of {entry['num_test_scenes']} scenes, "
+              f"{sum(entry['wall_seconds'].values()):.1f} s")
+    print(f"wrote {out_dir}/metrics.json, table.md, figures/, meshes/")
+
+
+def default_out(experiment: str, name: str) -> Path:
+    """``results/<experiment>/<name>``."""
+    return RESULTS_ROOT / experiment / name
+

@@ -1,0 +1,99 @@
+"""Table III and *No deformed*: a target object learnt from its nominal shape plus k deformations.
+
+``--k 0`` is the paper's *No deformed* (split ``no_deformed``: every scene of
+the other objects and the target's nominal shape in training, the target's
+deformations in test); ``--k 1..4`` is *k deformed* (split ``k_deformed``:
+as before plus k of the target's deformations, chosen by ``--seed``, in
+training; the others in test). The paper's target is object 2;
+``--target all`` runs every object in turn, each with its own training.
+
+    python -m experiments.object_gen --k 0|1|2|3|4 [--target 2|all]
+                                     [--method ssd|virdo|all] [--preset paper|cpu|smoke]
+                                     [--data PATH] [--out DIR] [--seed N] [--fresh]
+
+Writes by default ``results/object_gen/no_deformed`` (k = 0) or
+``results/object_gen/k<k>`` for the paper's target; another target T goes to
+``..._target<T>``, and ``--target all`` to ``..._all/target<T>`` per object.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from experiments import common, paper_numbers, tables
+
+EXPERIMENT = "object_gen"
+KS = (0,) + paper_numbers.TABLE_III_KS
+
+
+def split_name(k: int) -> str:
+    """``no_deformed`` for k = 0, else ``k_deformed``."""
+    return "no_deformed" if k == 0 else "k_deformed"
+
+
+def split_options(k: int, target: int, seed: int) -> dict:
+    """The options ``splits.make`` takes for this k and target."""
+    return {"target": target} if k == 0 else {"target": target, "k": k, "seed": seed}
+
+
+def run_stem(k: int) -> str:
+    """``no_deformed`` or ``k<k>``: the result directory's name for the paper's target."""
+    return "no_deformed" if k == 0 else f"k{k}"
+
+
+def parse_target(text: str) -> int | str:
+    """``--target``: an object id or ``all``."""
+    if text == "all":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--target must be an object id or 'all', got {text!r}")
+
+
+def render_table(document: dict) -> str:
+    """table.md: Table III (with *No deformed* as k = 0), this run's column filled."""
+    options = document["options"]
+    note = "" if options["target"] == paper_numbers.PAPER_TARGET_OBJECT else (
+        f"\nTarget object {options['target']}; the paper's numbers are for object "
+        f"{paper_numbers.PAPER_TARGET_OBJECT}.\n")
+    return ("# Table III: object generalisation, k deformed samples of the target (CD x 1e3)\n\n"
+            + tables.table_iii({options.get("k", 0): document}) + note
+            + tables.run_notes(document) + tables.figure_links(document))
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    """Runs one k for one target (or every target); returns the metrics documents written."""
+    parser = argparse.ArgumentParser(prog=f"python -m experiments.{EXPERIMENT}",
+                                     description="Table III / No deformed: object generalisation")
+    parser.add_argument("--k", type=int, choices=KS, default=0,
+                        help="deformations of the target in training (0 = No deformed)")
+    parser.add_argument("--target", type=parse_target, default=None,
+                        help="target object id, or 'all' (default: the preset's, object 2 "
+                             "as in the paper; object 1 on the smoke data)")
+    common.add_common_options(parser)
+    args = parser.parse_args(argv)
+    settings = common.settings_from_args(args)
+    dataset = common.load_dataset(settings.data_path)
+    target = settings.preset.target if args.target is None else args.target
+    stem = run_stem(args.k)
+    if target == "all":
+        base = args.out or common.default_out(EXPERIMENT, f"{stem}_all")
+        runs = [(t, Path(base) / f"target{t}") for t in dataset.object_ids]
+    else:
+        suffix = "" if target == paper_numbers.PAPER_TARGET_OBJECT else f"_target{target}"
+        runs = [(target, args.out or common.default_out(EXPERIMENT, stem + suffix))]
+    documents = []
+    for object_id, out_dir in runs:
+        options = split_options(args.k, object_id, settings.seed)
+        split = common.make_split(split_name(args.k), dataset, **options)
+        document = common.run_split(EXPERIMENT, split_name(args.k), split, settings, out_dir,
+                                    options, render_table=render_table)
+        common.print_summary(document, out_dir)
+        documents.append(document)
+    return documents
+
+
+if __name__ == "__main__":
+    main()

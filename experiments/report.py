@@ -1,0 +1,159 @@
+"""Gathers every ``metrics.json`` under ``results/`` into ``results/REPORT.md``.
+
+The page holds the paper's four tables with the paper's numbers and ours
+side by side (Table III with *No deformed* as k = 0, for the paper's target
+object 2; other targets in a table of their own), the list of every run with
+its budget, failures and wall times, and the runs' figures. Where several
+runs fill the same cell (same experiment, split and options), the newest
+one (by its ``finished`` time) is shown and all are listed.
+
+    python -m experiments.report [--results DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from experiments import paper_numbers, tables
+from experiments.common import RESULTS_ROOT
+
+REPORT_NAME = "REPORT.md"
+
+
+def find_documents(results_root: Path) -> list[tuple[Path, dict]]:
+    """(path relative to ``results_root``, document) of every metrics.json, sorted by path."""
+    found = []
+    for path in sorted(Path(results_root).rglob("metrics.json")):
+        found.append((path.relative_to(results_root), json.loads(path.read_text())))
+    return found
+
+
+def newest(documents: list[tuple[Path, dict]]) -> tuple[Path, dict] | None:
+    """The document with the latest ``finished`` timestamp (ISO strings sort in time order)."""
+    return max(documents, key=lambda item: item[1]["finished"], default=None)
+
+
+def select(found, experiment: str, keep=lambda d: True) -> list[tuple[Path, dict]]:
+    """The documents of one experiment that ``keep`` accepts."""
+    return [(p, d) for p, d in found if d.get("experiment") == experiment and keep(d)]
+
+
+def object_gen_k(document: dict) -> int:
+    """k of an object_gen run (0 = No deformed)."""
+    return int(document["options"].get("k", 0))
+
+
+def source_line(cells: dict) -> str:
+    """'cells from: ...' naming the run directory and preset behind each filled column."""
+    parts = [f"{label}: `{path.parent}` (preset {doc['preset']})"
+             for label, (path, doc) in cells.items()]
+    return "\nCells from " + ("; ".join(parts) if parts else "no run yet") + ".\n"
+
+
+def build_report(results_root: Path) -> str:
+    """The markdown of REPORT.md for the runs under ``results_root``."""
+    results_root = Path(results_root)
+    found = find_documents(results_root)
+    shown: list[tuple[Path, dict]] = []
+    lines = ["# Results: the paper's tables, its numbers beside ours\n",
+             "Chamfer distance x 1e3 on normalised coordinates, mean ± std over test scenes "
+             "(failures counted apart, never dropped). Paper: the SSD paper, Section V.\n"]
+
+    table_one = newest(select(found, "shape_recon"))
+    lines += ["## Table I: shape reconstruction with known deformations\n",
+              tables.table_i(None if table_one is None else table_one[1]),
+              source_line({} if table_one is None else {"known": table_one})]
+    shown += [table_one] if table_one else []
+
+    table_two = {}
+    for split in paper_numbers.TABLE_II_SPLITS:
+        chosen = newest(select(found, "force_gen", lambda d, s=split: d["split"] == s))
+        if chosen:
+            table_two[split] = chosen
+    lines += ["## Table II: force generalisation\n",
+              tables.table_ii({split: doc for split, (_, doc) in table_two.items()}),
+              source_line(table_two)]
+    shown += list(table_two.values())
+
+    target = paper_numbers.PAPER_TARGET_OBJECT
+    object_runs = select(found, "object_gen")
+    table_three = {}
+    for k in (0,) + paper_numbers.TABLE_III_KS:
+        chosen = newest([(p, d) for p, d in object_runs
+                         if object_gen_k(d) == k and d["options"]["target"] == target])
+        if chosen:
+            table_three[k] = chosen
+    lines += [f"## Table III and *No deformed* (k = 0): object generalisation, target object "
+              f"{target}\n",
+              tables.table_iii({k: doc for k, (_, doc) in table_three.items()}),
+              source_line({f"k = {k}": item for k, item in table_three.items()})]
+    shown += list(table_three.values())
+    other_targets = sorted({d["options"]["target"] for _, d in object_runs} - {target})
+    for other in other_targets:
+        cells = {}
+        for k in (0,) + paper_numbers.TABLE_III_KS:
+            chosen = newest([(p, d) for p, d in object_runs
+                             if object_gen_k(d) == k and d["options"]["target"] == other])
+            if chosen:
+                cells[k] = chosen
+        lines += [f"### Target object {other} (the paper's numbers are for object {target})\n",
+                  tables.table_iii({k: doc for k, (_, doc) in cells.items()}),
+                  source_line({f"k = {k}": item for k, item in cells.items()})]
+        shown += list(cells.values())
+
+    table_four = newest(select(found, "efficiency"))
+    lines += ["## Table IV: model efficiency\n",
+              tables.table_iv({} if table_four is None else table_four[1]["methods"])]
+    if table_four is None:
+        lines.append("\nNo efficiency run yet: `python -m experiments.efficiency`.\n")
+    else:
+        path, document = table_four
+        lines.append(f"\nFrom `{path.parent}`: rendering measured on `{document['device']}`, "
+                     f"median of {document['repeats']} reconstructions; training time read from "
+                     + ", ".join(f"{m}: `{e['source_metrics'] or 'trained by efficiency'}`"
+                                 for m, e in document["methods"].items()) + ".\n")
+
+    lines += ["## Every run\n", runs_table(found)]
+    lines.append("## Figures\n")
+    for path, document in shown:
+        lines.append(f"### {document['experiment']} / {path.parent}\n")
+        lines.append(tables.figure_links(document, prefix=f"{path.parent.as_posix()}/"))
+    return "\n".join(lines)
+
+
+def runs_table(found: list[tuple[Path, dict]]) -> str:
+    """One row per (run, method): options, preset, result, failures, training and wall times."""
+    header = ["run", "split", "options", "preset", "method", "CD x 1e3", "failed", "epochs",
+              "training s", "run wall s"]
+    rows = []
+    for path, document in found:
+        if document["experiment"] == "efficiency":
+            continue
+        for method, entry in document["methods"].items():
+            rows.append([f"`{path.parent}`", document["split"], str(document["options"]),
+                         document["preset"], method, tables.fmt_ours(entry),
+                         f"{entry['num_failures']}/{entry['num_test_scenes']}",
+                         str(entry["epochs"]), f"{entry['train_seconds']:.1f}",
+                         f"{document['wall_seconds']:.1f}"])
+    return tables.markdown_table(header, rows)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """Writes ``<results>/REPORT.md``; returns its path."""
+    parser = argparse.ArgumentParser(prog="python -m experiments.report",
+                                     description="gather results/**/metrics.json into REPORT.md")
+    parser.add_argument("--results", type=Path, default=RESULTS_ROOT,
+                        help="folder searched for metrics.json (default results/)")
+    args = parser.parse_args(argv)
+    if not Path(args.results).is_dir():
+        raise SystemExit(f"{args.results} is not a folder; run an experiment first")
+    path = Path(args.results) / REPORT_NAME
+    path.write_text(build_report(args.results))
+    print(f"wrote {path}")
+    return path
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,355 @@
+"""Tests of the experiments: every module end to end, the files written and the metrics schema.
+
+Two kinds of runs:
+
+* Harness runs replace the methods by an analytic oracle on sphere scenes
+  (tests/helpers.py: a sphere's centre is 0.05 x force, its radius grows with
+  the object id). The oracle renders each scene's sphere from its object id
+  and force, grown by ``OFFSET``, so every point of its mesh lies OFFSET from
+  the true surface: the Chamfer x 1e3 of each scene is at least OFFSET^2 x 1e3
+  and only a sampling term above it, and a scene paired with the wrong mesh
+  would be far off. It can also fail on chosen scenes.
+* End-to-end runs train the real SSD with the ``smoke`` preset on the
+  simulator's ``tiny`` data (its default for that preset), shared by the
+  tests through a module-scoped fixture.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from experiments import common, efficiency, force_gen, object_gen, paper_numbers, report
+from experiments import shape_recon
+from ssd_jax.data import Dataset, save
+from ssd_jax.methods import ReconstructionFailure, TrainedModel
+from tests.helpers import make_forces, make_sphere_scene
+
+OFFSET = 0.1  # the oracle's spheres are this much larger than the truth
+NUM_OBJECTS, NUM_DEFORMATIONS = 3, 6
+METHOD_KEYS = {"cd_mean", "cd_std", "per_scene", "failures", "num_failures", "num_test_scenes",
+               "params", "train_seconds", "epochs", "preset", "run_dir", "wall_seconds"}
+TOP_KEYS = {"experiment", "split", "units", "methods", "options", "preset", "seed", "data",
+            "eval", "num_train_scenes", "num_test_scenes", "figures", "started", "finished",
+            "wall_seconds"}
+
+
+def dense_sphere_dataset() -> Dataset:
+    """3 sphere objects x (nominal + 6 forces), 3,000 GT surface points each."""
+    rng = np.random.default_rng(0)
+    scenes = []
+    for obj in range(NUM_OBJECTS):
+        scenes.append(make_sphere_scene(obj, None, np.zeros(3), rng, num_surface=1500))
+        for j, force in enumerate(make_forces(NUM_DEFORMATIONS, rng)):
+            scenes.append(make_sphere_scene(obj, obj * NUM_DEFORMATIONS + j, force, rng,
+                                            num_surface=1500))
+    return Dataset(tuple(scenes))
+
+
+class OracleSpheres:
+    """A stand-in method for harness tests: renders the known sphere law, grown by OFFSET."""
+
+    def __init__(self, name: str, fail_deform_ids=()):
+        self.name = name
+        self.fail_deform_ids = set(fail_deform_ids)
+        self.fit_calls = 0
+
+    def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True):
+        self.fit_calls += 1
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        return TrainedModel(self.name, params={}, config=None, num_params=1234,
+                            train_seconds=12.5, epochs=7, out_dir=str(out_dir))
+
+    def reconstruct(self, model, scenes):
+        outputs = []
+        for scene in scenes:
+            if scene.deform_id in self.fail_deform_ids:
+                outputs.append(ReconstructionFailure(scene.object_id, scene.deform_id,
+                                                     "oracle: no surface found"))
+                continue
+            radius = 0.4 + 0.1 * scene.object_id + OFFSET
+            mesh = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+            mesh.apply_translation(0.05 * scene.force.astype(np.float64))
+            outputs.append(mesh)
+        return outputs
+
+
+@pytest.fixture
+def sphere_data(tmp_path) -> tuple[Path, Dataset]:
+    dataset = dense_sphere_dataset()
+    return save(dataset, tmp_path / "spheres.npz"), dataset
+
+
+@pytest.fixture
+def oracles(monkeypatch) -> dict:
+    """Both method names served by oracles; VIRDO's fails on deformations 0 and 7."""
+    methods = {"ssd": OracleSpheres("ssd"), "virdo": OracleSpheres("virdo", fail_deform_ids={0, 7})}
+    monkeypatch.setattr(common, "load_method", lambda name: methods[name])
+    return methods
+
+
+def keys_of(entries) -> set:
+    return {(e["object_id"], e["deform_id"]) for e in entries}
+
+
+def check_schema(document: dict, out_dir: Path, num_test: int, methods: tuple[str, ...]) -> None:
+    """The DESIGN.md keys and types, and the files of a run."""
+    assert TOP_KEYS <= set(document)
+    assert document["units"] == "chamfer x 1e3"
+    assert document["num_test_scenes"] == num_test
+    assert set(document["methods"]) == set(methods)
+    assert isinstance(document["eval"]["num_points"], int)
+    for method, entry in document["methods"].items():
+        assert METHOD_KEYS <= set(entry)
+        assert isinstance(entry["params"], int) and isinstance(entry["epochs"], int)
+        assert isinstance(entry["train_seconds"], float)
+        assert len(entry["per_scene"]) + len(entry["failures"]) == num_test
+        assert entry["num_failures"] == len(entry["failures"])
+        for scene in entry["per_scene"]:
+            assert isinstance(scene["object_id"], int)
+            assert scene["deform_id"] is None or isinstance(scene["deform_id"], int)
+            assert isinstance(scene["cd"], float) and np.isfinite(scene["cd"])
+            assert (out_dir / scene["mesh"]).is_file()
+        cds = [scene["cd"] for scene in entry["per_scene"]]
+        if cds:
+            assert entry["cd_mean"] == pytest.approx(np.mean(cds))
+            assert entry["cd_std"] == pytest.approx(np.std(cds))
+        assert len(list((out_dir / "meshes" / method).glob("*.ply"))) == len(cds)
+    on_disk = json.loads((out_dir / "metrics.json").read_text())
+    assert on_disk == document
+    assert (out_dir / "table.md").is_file()
+    assert (out_dir / "figures" / "cd_per_scene.png").is_file()
+    assert all((out_dir / path).is_file() for path in document["figures"])
+
+
+def test_force_gen_highest_with_oracle(sphere_data, oracles, tmp_path):
+    path, dataset = sphere_data
+    out = tmp_path / "highest"
+    document = force_gen.main(["--split", "highest", "--preset", "smoke", "--data", str(path),
+                               "--out", str(out), "--quiet"])
+    # Brute force: the smoke preset withholds the one largest force of every object.
+    expected = set()
+    for obj in range(NUM_OBJECTS):
+        deformed = [s for s in dataset.scenes if s.object_id == obj and s.deform_id is not None]
+        expected.add(max(deformed, key=lambda s: np.linalg.norm(s.force)).key)
+    check_schema(document, out, len(expected), ("ssd",))
+    entry = document["methods"]["ssd"]
+    assert keys_of(entry["per_scene"]) == expected
+    assert document["num_train_scenes"] == len(dataset) - len(expected)
+    for scene in entry["per_scene"]:
+        assert OFFSET**2 * 1e3 * 0.97 <= scene["cd"] <= OFFSET**2 * 1e3 + 4.0
+    assert document["options"] == {"num_withheld": 1}
+    assert len(document["figures"]) == 1 + common.EXPERIMENT_PRESETS["smoke"].figure_scenes
+    table = (out / "table.md").read_text()
+    assert "1.993 ± 1.21" in table and "375.8 ± 82.1" in table
+    assert f"{entry['cd_mean']:.4g} ± {entry['cd_std']:.4g}" in table
+
+
+def test_failures_are_listed_and_counted(sphere_data, oracles, tmp_path):
+    path, dataset = sphere_data
+    out = tmp_path / "direction"
+    document = force_gen.main(["--split", "direction", "--method", "all", "--preset", "smoke",
+                               "--data", str(path), "--out", str(out), "--quiet"])
+    test_keys = {s.key for s in dataset.deformed() if s.force[1] < 0}
+    check_schema(document, out, len(test_keys), ("ssd", "virdo"))
+    failed_ids = {d for _, d in test_keys} & {0, 7}
+    assert failed_ids, "the fixture must make some test scene fail"
+    virdo = document["methods"]["virdo"]
+    assert {f["deform_id"] for f in virdo["failures"]} == failed_ids
+    assert all(f["reason"] == "oracle: no surface found" for f in virdo["failures"])
+    assert keys_of(virdo["per_scene"]) | keys_of(virdo["failures"]) == test_keys
+    assert document["methods"]["ssd"]["num_failures"] == 0
+    assert f"({len(failed_ids)} failed)" in (out / "table.md").read_text()
+
+
+def test_rerun_reuses_the_run_directory(sphere_data, oracles, tmp_path):
+    path, _ = sphere_data
+    argv = ["--split", "lowest", "--preset", "smoke", "--data", str(path), "--out",
+            str(tmp_path / "lowest"), "--quiet"]
+    first = force_gen.main(argv)
+    second = force_gen.main(argv + ["--fresh"])
+    assert first["methods"]["ssd"]["run_dir"] == second["methods"]["ssd"]["run_dir"] == "runs/ssd"
+    assert (tmp_path / "lowest" / "runs" / "ssd").is_dir()
+    assert oracles["ssd"].fit_calls == 2
+
+
+def test_shape_recon_reports_nominal_and_deformed_apart(sphere_data, oracles, tmp_path):
+    path, dataset = sphere_data
+    out = tmp_path / "known"
+    document = shape_recon.main(["--preset", "smoke", "--data", str(path), "--out", str(out),
+                                 "--quiet"])
+    check_schema(document, out, len(dataset), ("ssd",))
+    entry = document["methods"]["ssd"]
+    for group, is_nominal, count in (("nominal", True, NUM_OBJECTS),
+                                     ("deformed", False, NUM_OBJECTS * NUM_DEFORMATIONS)):
+        cds = [e["cd"] for e in entry["per_scene"] if (e["deform_id"] is None) == is_nominal]
+        assert entry[group]["num_scenes"] == count == len(cds)
+        assert entry[group]["cd_mean"] == pytest.approx(np.mean(cds))
+        assert entry[group]["cd_std"] == pytest.approx(np.std(cds))
+    assert "0.2035 ± 0.05293" in (out / "table.md").read_text()
+
+
+def test_object_gen_splits_and_default_folders(sphere_data, oracles, tmp_path, monkeypatch):
+    path, dataset = sphere_data
+    monkeypatch.chdir(tmp_path)
+    common_argv = ["--preset", "smoke", "--data", str(path), "--quiet"]
+    (no_deformed,) = object_gen.main(["--k", "0", "--target", "2"] + common_argv)
+    assert keys_of(no_deformed["methods"]["ssd"]["per_scene"]) == {
+        s.key for s in dataset.deformed(2)}
+    assert no_deformed["split"] == "no_deformed" and no_deformed["options"] == {"target": 2}
+    assert Path("results/object_gen/no_deformed/metrics.json").is_file()
+    (k_two,) = object_gen.main(["--k", "2", "--target", "2"] + common_argv)
+    tested = keys_of(k_two["methods"]["ssd"]["per_scene"])
+    assert len(tested) == NUM_DEFORMATIONS - 2 and tested < {s.key for s in dataset.deformed(2)}
+    assert Path("results/object_gen/k2/metrics.json").is_file()
+    every = object_gen.main(["--k", "1", "--target", "all"] + common_argv)
+    assert [d["options"]["target"] for d in every] == [0, 1, 2]
+    for obj in range(NUM_OBJECTS):
+        assert Path(f"results/object_gen/k1_all/target{obj}/metrics.json").is_file()
+    assert "5.883" in Path("results/object_gen/no_deformed/table.md").read_text()
+
+
+def test_report_puts_paper_and_ours_side_by_side(sphere_data, oracles, tmp_path, monkeypatch):
+    path, _ = sphere_data
+    monkeypatch.chdir(tmp_path)
+    argv = ["--preset", "smoke", "--data", str(path), "--quiet"]
+    highest = force_gen.main(["--split", "highest"] + argv)
+    known = shape_recon.main(argv)
+    efficiency_doc = efficiency.main(argv)
+    assert efficiency_doc["methods"]["ssd"]["params"] == 1234
+    assert efficiency_doc["methods"]["ssd"]["train_seconds"] == 12.5
+    assert efficiency_doc["methods"]["ssd"]["source_metrics"] == str(
+        Path("results/shape_recon/known/metrics.json"))
+    assert len(efficiency_doc["methods"]["ssd"]["render_seconds_all"]) == 3
+    page = report.main([]).read_text()
+    ssd_row = next(line for line in page.splitlines()
+                   if line.startswith("| SSD (ours) | 0.872"))
+    ours = highest["methods"]["ssd"]
+    cells = [cell.strip() for cell in ssd_row.strip("|").split("|")]
+    assert cells[5] == "1.993 ± 1.21"
+    assert cells[6] == f"{ours['cd_mean']:.4g} ± {ours['cd_std']:.4g}"
+    assert cells[2] == "not run"  # Random (ours): no run
+    nominal = known["methods"]["ssd"]["nominal"]
+    assert f"| SSD (ours) | 0.2035 ± 0.05293 | {nominal['cd_mean']:.4g}" in page
+    assert "| VIRDO | 52.6M | not run |" in page
+    assert "| SSD (ours) | 1.0M | 1.2k | 0.450 | 0.003 |" in page
+    assert "force_gen/highest/figures/cd_per_scene.png" in page
+
+
+def test_paper_numbers_match_the_paper_text():
+    tex = Path(__file__).resolve().parents[2] / "shared" / "paper" / "shape-space-deformer.tex"
+    if not tex.is_file():
+        pytest.skip("the paper's source is not beside the checkout")
+    text = tex.read_text()
+    numbers = [paper_numbers.TABLE_I["virdo"]["nominal"], paper_numbers.TABLE_I["ssd"]["deformed"]]
+    numbers += [paper_numbers.TABLE_II[m][s] for m in ("virdo", "ssd")
+                for s in paper_numbers.TABLE_II_SPLITS]
+    for mean, std in numbers:
+        assert f"{mean:g}" in text and f"{std:g}" in text
+    for value in list(paper_numbers.TABLE_III["ssd"].values()) + [paper_numbers.NO_DEFORMED["ssd"]]:
+        assert f"{value:g}" in text
+
+
+# ---------------------------------------------------------------- end to end: real SSD, smoke
+
+
+def ssd_available() -> bool:
+    try:
+        return callable(getattr(importlib.import_module("ssd_jax.ssd"), "fit", None))
+    except ImportError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def smoke_results(tmp_path_factory):
+    """Every experiment run once for SSD on the smoke preset, in one results/ folder."""
+    if not ssd_available():
+        pytest.skip("ssd_jax.ssd.fit is not available")
+    root = tmp_path_factory.mktemp("smoke")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(root)
+        patch.setenv("SSD_JAX_CACHE", str(root / "cache"))
+        argv = ["--preset", "smoke", "--quiet"]
+        documents = {
+            "force_gen": force_gen.main(["--split", "highest"] + argv),
+            "shape_recon": shape_recon.main(argv),
+            "object_gen": object_gen.main(["--k", "1"] + argv)[0],
+            "rerun": force_gen.main(["--split", "highest"] + argv),
+            "efficiency": efficiency.main(argv),
+        }
+        documents["report"] = report.main([]).read_text()
+    return root, documents
+
+
+def smoke_dataset(root: Path) -> Dataset:
+    from ssd_jax.data import load
+
+    (path,) = (root / "cache").glob("*.npz")
+    return load(path)
+
+
+def test_smoke_force_gen(smoke_results):
+    root, documents = smoke_results
+    document = documents["force_gen"]
+    out = root / "results" / "force_gen" / "highest"
+    dataset = smoke_dataset(root)
+    check_schema(document, out, len(dataset.object_ids), ("ssd",))
+    assert document["data"] == str(next((root / "cache").glob("*.npz")).resolve())
+    entry = document["methods"]["ssd"]
+    assert entry["epochs"] > 0 and entry["params"] > 0 and entry["train_seconds"] > 0
+    assert all(scene["watertight"] for scene in entry["per_scene"])
+
+
+def test_smoke_rerun_reuses_the_checkpoint(smoke_results):
+    _, documents = smoke_results
+    first, again = documents["force_gen"]["methods"]["ssd"], documents["rerun"]["methods"]["ssd"]
+    assert again["epochs"] == first["epochs"]
+    assert again["train_seconds"] == pytest.approx(first["train_seconds"])
+    assert keys_of(again["per_scene"]) == keys_of(first["per_scene"])
+    assert [e["cd"] for e in again["per_scene"]] == pytest.approx(
+        [e["cd"] for e in first["per_scene"]], rel=1e-5)
+
+
+def test_smoke_shape_recon(smoke_results):
+    root, documents = smoke_results
+    dataset = smoke_dataset(root)
+    document = documents["shape_recon"]
+    check_schema(document, root / "results" / "shape_recon" / "known", len(dataset), ("ssd",))
+    entry = document["methods"]["ssd"]
+    assert entry["nominal"]["num_scenes"] == len(dataset.object_ids)
+    assert entry["deformed"]["num_scenes"] == len(dataset.deformed())
+
+
+def test_smoke_object_gen(smoke_results):
+    root, documents = smoke_results
+    dataset = smoke_dataset(root)
+    document = documents["object_gen"]
+    target = common.EXPERIMENT_PRESETS["smoke"].target
+    out = root / "results" / "object_gen" / f"k1_target{target}"
+    check_schema(document, out, len(dataset.deformed(target)) - 1, ("ssd",))
+    assert document["options"] == {"target": target, "k": 1, "seed": 0}
+
+
+def test_smoke_efficiency(smoke_results):
+    root, documents = smoke_results
+    entry = documents["efficiency"]["methods"]["ssd"]
+    known = documents["shape_recon"]["methods"]["ssd"]
+    assert entry["params"] == known["params"] and entry["epochs"] == known["epochs"]
+    assert entry["train_seconds"] == pytest.approx(known["train_seconds"])
+    assert entry["render_seconds"] == pytest.approx(np.median(entry["render_seconds_all"]))
+    assert (root / "results" / "efficiency" / "table.md").is_file()
+
+
+def test_smoke_report(smoke_results):
+    root, documents = smoke_results
+    page = documents["report"]
+    assert (root / "results" / "REPORT.md").read_text() == page
+    for heading in ("## Table I", "## Table II", "## Table III", "## Table IV"):
+        assert heading in page
+    highest = documents["force_gen"]["methods"]["ssd"]
+    assert f"1.993 ± 1.21 | {highest['cd_mean']:.4g} ± {highest['cd_std']:.4g}" in page
