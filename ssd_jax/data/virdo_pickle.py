@@ -201,9 +201,8 @@ def _torch_load(path: Path, torch) -> Any:
         raise _refusal(path, f"content of a torch.save file ({error})") from None
 
 
-def _read_pickle(path: Path) -> Any:
+def _read_pickle(path: Path, torch) -> Any:
     """The unpickled object; refuses any global beyond tensors and plain containers."""
-    torch = _import_torch(path)
     try:
         if zipfile.is_zipfile(path):
             return _torch_load(path, torch)
@@ -358,7 +357,7 @@ def load_virdo(path: str | os.PathLike, include_test: bool = False) -> Dataset:
     """
     path = Path(path)
     torch = _import_torch(path)
-    data = _read_pickle(path)
+    data = _read_pickle(path, torch)
     splits = SPLITS if include_test else SPLITS[:1]
     if not isinstance(data, dict) or any(split not in data for split in splits):
         raise DataError(f"{path}: expected a dict with keys {list(splits)}, got {_describe(data)}")
