@@ -202,3 +202,10 @@ def test_unknown_suffix(tmp_path):
         load(tmp_path / "data.csv")
     with pytest.raises(DataError, match="no such file"):
         load(tmp_path / "missing.npz")
+
+
+def test_saved_file_has_ordinary_permissions(tmp_path):
+    umask = os.umask(0)
+    os.umask(umask)
+    path = save(make_dataset(1, 1), tmp_path / "data.npz")
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask

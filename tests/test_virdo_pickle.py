@@ -263,3 +263,10 @@ def test_failed_save_keeps_existing_file(tmp_path, monkeypatch):
         save(make_dataset(2, 2), path)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["virdo.pickle"]
+
+
+def test_saved_file_has_ordinary_permissions(tmp_path):
+    umask = os.umask(0)
+    os.umask(umask)
+    path = save(make_dataset(1, 1), tmp_path / "virdo.pkl")
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask

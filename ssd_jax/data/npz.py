@@ -17,12 +17,12 @@ place, so an existing file is never left half-written.
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from ssd_jax.data.atomic import write_atomically
 from ssd_jax.data.scene import ARRAY_FIELDS, DataError, Dataset, Scene
 
 FORMAT_VERSION = 1
@@ -45,16 +45,7 @@ def save_npz(dataset: Dataset, path: str | os.PathLike) -> Path:
         entries[prefix + "scale"] = np.asarray(scene.scale, dtype=np.float64)
         for field in ARRAY_FIELDS:
             entries[prefix + field] = getattr(scene, field)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            np.savez_compressed(stream, **entries)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomically(path, lambda stream: np.savez_compressed(stream, **entries))
 
 
 def _entry(archive, path: Path, key: str) -> np.ndarray:

@@ -46,7 +46,6 @@ import collections
 import io
 import os
 import pickle
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
@@ -56,6 +55,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from ssd_jax.data.atomic import write_atomically
 from ssd_jax.data.scene import DataError, Dataset, Scene, scene_label
 
 SPLITS = ("train", "test")
@@ -438,13 +438,6 @@ def save_virdo(dataset: Dataset, path: str | os.PathLike) -> Path:
         key = NOMINAL_KEY if scene.is_nominal else scene.deform_id
         objects.setdefault(scene.object_id, {})[key] = _scene_entry(scene, torch)
     data = {"train": objects, "test": objects}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            pickle.dump(data, stream, protocol=PICKLE_PROTOCOL)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomically(
+        path, lambda stream: pickle.dump(data, stream, protocol=PICKLE_PROTOCOL)
+    )
