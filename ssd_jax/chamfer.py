@@ -27,10 +27,15 @@ DEFAULT_CHUNK_SIZE = 1024
 
 
 def _pairwise_sq_dist(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Squared distances, (n, 3) x (m, 3) -> (n, m), via one matmul."""
+    """Squared distances, (n, 3) x (m, 3) -> (n, m), via one full-float32 matmul.
+
+    The matmul asks for HIGHEST precision: JAX's default lets GPUs use TF32
+    (10-bit mantissa), which would pick wrong nearest neighbours.
+    """
     a_sq = jnp.sum(a * a, axis=-1)[:, None]
     b_sq = jnp.sum(b * b, axis=-1)[None, :]
-    return jnp.maximum(a_sq + b_sq - 2.0 * (a @ b.T), 0.0)
+    cross = jnp.matmul(a, b.T, precision=jax.lax.Precision.HIGHEST)
+    return jnp.maximum(a_sq + b_sq - 2.0 * cross, 0.0)
 
 
 def nearest_index(

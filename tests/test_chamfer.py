@@ -219,3 +219,13 @@ def test_large_clouds_are_chunked_and_exact():
         pytest.skip("this backend gives no compiled memory analysis")
     assert memory.temp_size_in_bytes < full_matrix_bytes / 10
     np.testing.assert_allclose(float(compiled(a, a + shift)), float(shift @ shift), rtol=1e-4)
+
+
+def test_distance_matmul_asks_for_full_float32_precision():
+    """JAX's default precision lets GPUs use TF32, which picks wrong neighbours: the
+    nearest-neighbour search must request HIGHEST (CPU results cannot show this)."""
+    jaxpr = str(jax.make_jaxpr(chamfer.chamfer_distance)(grid_cloud()[:40], grid_cloud()[:30]))
+    assert jaxpr.count("dot_general") >= 2
+    assert jaxpr.count("dot_general") == jaxpr.count(
+        "precision=(Precision.HIGHEST, Precision.HIGHEST)"
+    )
