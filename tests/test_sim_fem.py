@@ -112,3 +112,14 @@ def test_mirrored_load_gives_mirrored_answer(strip):
     np.testing.assert_allclose(
         left_field[mirror] * np.array([-1.0, 1.0, 1.0]), right_field, atol=1e-9 * np.abs(right_field).max()
     )
+
+
+def test_stiffness_equals_scikit_fem_reference_model():
+    """The exact low-order quadrature form against scikit-fem's own elasticity model at degree 4."""
+    from skfem import Basis, asm
+    from skfem.models.elasticity import lame_parameters, linear_elasticity
+
+    body = ElasticBody(box_mesh((0.01, 0.004, 0.03), (2, 1, 3)), 2.0e9, 0.3, lambda x: x[2] < 1e-9)
+    reference = asm(linear_elasticity(*lame_parameters(2.0e9, 0.3)), Basis(body.mesh, body.element))
+    difference = abs(body.stiffness - reference).max()
+    assert difference <= 1e-12 * abs(reference).max()

@@ -19,10 +19,36 @@ from typing import Callable
 
 import numpy as np
 import scipy.sparse.linalg
-from skfem import Basis, ElementTetP2, ElementVector, FacetBasis, Functional, LinearForm, MeshTet, asm
-from skfem.models.elasticity import lame_parameters, linear_elasticity
+from skfem import (
+    Basis,
+    BilinearForm,
+    ElementTetP2,
+    ElementVector,
+    FacetBasis,
+    Functional,
+    LinearForm,
+    MeshTet,
+    asm,
+)
+from skfem.helpers import ddot, div, sym_grad
+from skfem.models.elasticity import lame_parameters
 
 from ssd_jax.sim.geometry import TetMesh
+
+
+# P2 gradients are linear on straight-sided tetrahedra: degree-2 quadrature integrates the
+# stiffness exactly (scikit-fem's default, degree 4, gives the same matrix at 2.5x the cost).
+STIFFNESS_QUADRATURE_ORDER = 2
+
+
+def isotropic_elasticity(lam: float, mu: float) -> BilinearForm:
+    """The bilinear form lam div(u) div(v) + 2 mu eps(u) : eps(v) of isotropic linear elasticity."""
+
+    @BilinearForm
+    def form(u, v, w):
+        return lam * div(u) * div(v) + 2.0 * mu * ddot(sym_grad(u), sym_grad(v))
+
+    return form
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,9 +95,9 @@ class ElasticBody:
         self.poisson_ratio = float(poisson_ratio)
         self.mesh = MeshTet(np.ascontiguousarray(mesh.vertices.T), np.ascontiguousarray(mesh.tets.T))
         self.element = ElementVector(ElementTetP2())
-        self.basis = Basis(self.mesh, self.element)
+        self.basis = Basis(self.mesh, self.element, intorder=STIFFNESS_QUADRATURE_ORDER)
         self.stiffness = asm(
-            linear_elasticity(*lame_parameters(self.youngs_modulus, self.poisson_ratio)), self.basis
+            isotropic_elasticity(*lame_parameters(self.youngs_modulus, self.poisson_ratio)), self.basis
         ).tocsr()
         clamped = np.asarray(is_clamped(self.basis.doflocs), dtype=bool)
         if not clamped.any():

@@ -2,9 +2,9 @@
 
 One figure per object (``<index>_<name>.png``), normalised coordinates:
 
-* top left: the nominal shape seen along y (x-z planform), with every load
-  case's contact centre (orange: u_y > 0, pressed from below; blue: u_y < 0);
-* the other panels: side views (z horizontal, y vertical) of four load cases
+* top: the nominal shape seen along y (z horizontal, x vertical), with every
+  load case's contact centre (orange: u_y > 0, pressed from below; blue: u_y < 0);
+* below: side views (z horizontal, y vertical) of four load cases
   from the smallest to the largest force, the nominal shape in grey, the
   deformed one coloured, its contact points in red and the force drawn as an
   arrow (its z-y components) at the patch.
@@ -37,40 +37,45 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
     """Writes the preview figure of one object to ``path`` (PNG)."""
     nominal = simulation.states[0]
     cases = _shown_cases(simulation)
-    figure, axes = plt.subplots(1, 1 + len(cases), figsize=(4.0 * (1 + len(cases)), 4.6))
+    figure, axes = plt.subplots(1 + len(cases), 1, figsize=(10.0, 2.6 * (1 + len(cases))), sharex=True)
     top = axes[0]
-    top.scatter(nominal[:, 0], nominal[:, 2], s=0.5, c="0.5")
+    top.scatter(nominal[:, 2], nominal[:, 0], s=0.3, c="0.5")
     for case in simulation.load_cases:
-        centre = (np.array(simulation.utensil.planform(*case.centre_st)) - simulation.centre[[0, 2]])
-        centre = centre / simulation.scale
-        top.plot(*centre, "o", ms=4, color="tab:orange" if case.pushes_bottom_face else "tab:blue")
-    top.set(title=f"{simulation.utensil.name}: nominal, contact centres", xlabel="x", ylabel="z")
+        centre = np.array(simulation.utensil.planform(*case.centre_st)) - simulation.centre[[0, 2]]
+        x, z = centre / simulation.scale
+        top.plot(z, x, "o", ms=4, color="tab:orange" if case.pushes_bottom_face else "tab:blue")
+    top.set(
+        title=f"object {simulation.object_id} {simulation.utensil.name}: nominal seen along y; "
+        f"contact centres (orange u_y > 0, blue u_y < 0); E = {simulation.youngs_modulus / 1e9:.2f} GPa",
+        ylabel="x", ylim=(-0.35, 0.35),
+    )
     top.set_aspect("equal")
     largest = max(case.magnitude for case in simulation.load_cases)
     for axis, index in zip(axes[1:], cases):
         case = simulation.load_cases[index]
         state = simulation.states[1 + index]
         scene = dataset.scene(simulation.object_id, case.deform_id)
-        axis.scatter(nominal[:, 2], nominal[:, 1], s=0.5, c="0.75")
-        axis.scatter(state[:, 2], state[:, 1], s=0.5, c="tab:green")
-        axis.scatter(scene.contact[:, 2], scene.contact[:, 1], s=3, c="red")
+        axis.scatter(nominal[:, 2], nominal[:, 1], s=0.3, c="0.75", label="nominal")
+        axis.scatter(state[:, 2], state[:, 1], s=0.3, c="tab:green", label="deformed")
+        axis.scatter(scene.contact[:, 2], scene.contact[:, 1], s=3, c="red", label="contact")
         anchor = scene.contact.mean(axis=0)
-        arrow = case.force / largest * ARROW_LENGTH
-        start = anchor - arrow  # the arrow ends at the patch: the force pushes into the surface
+        start = anchor - case.force / largest * ARROW_LENGTH  # the arrow ends at the patch
         axis.annotate(
             "", xy=(anchor[2], anchor[1]), xytext=(start[2], start[1]),
-            arrowprops=dict(arrowstyle="->", color="red", lw=1.5),
+            arrowprops=dict(arrowstyle="-|>", color="red", lw=1.5),
         )
         percent = 100.0 * simulation.max_displacement[index] / simulation.utensil.length
         axis.set(
-            title=f"deformation {case.deform_id}: |F| = {case.magnitude:.2f} N\n"
-            f"max displacement {1e3 * simulation.max_displacement[index]:.1f} mm ({percent:.1f} %)",
-            xlabel="z", ylabel="y", xlim=(-1, 1), ylim=(-0.6, 0.6),
+            title=f"side view, deformation {case.deform_id}: F = {np.round(case.force, 2).tolist()} N "
+            f"(|F| = {case.magnitude:.2f} N), max displacement "
+            f"{1e3 * simulation.max_displacement[index]:.1f} mm ({percent:.1f} % of length)",
+            ylabel="y", ylim=(-0.35, 0.35),
         )
         axis.set_aspect("equal")
+    axes[-1].set(xlabel="z", xlim=(-1, 1))
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
+    figure.savefig(path, dpi=100)
     plt.close(figure)
     return path
 
