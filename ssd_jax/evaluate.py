@@ -1,0 +1,107 @@
+"""The tables' metric on reconstructed meshes: Chamfer x 1e3 against the GT surface, per scene and mean +- std.
+
+    chamfer_x1e3(mesh, scene)    1e3 * chamfer_distance(P, scene.surface), P =
+                                 EVAL_SURFACE_POINTS points sampled uniformly (by
+                                 area) on the mesh with a fixed seed
+    summarize(values)            (mean, population std)
+    evaluate_run(model, reconstruct, scenes)
+                                 metrics of one trained method on scenes, as
+                                 DESIGN.md's metrics.json entry of a method
+
+Shared by every method (SSD, VIRDO) and the experiments harness. Coordinates
+are the data's normalised frame; ``chamfer_distance`` is the project's
+(``ssd_jax.chamfer``): the mean of the two one-way mean squared distances.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+
+from ssd_jax.chamfer import chamfer_distance
+from ssd_jax.data import Scene
+from ssd_jax.methods import ReconstructionFailure, TrainedModel
+
+EVAL_SURFACE_POINTS = 10_000  # points sampled on each reconstructed mesh
+EVAL_SEED = 0  # seed of that sampling
+UNITS = "chamfer x 1e3"
+
+
+def sample_mesh_surface(mesh: trimesh.Trimesh, num_points: int, seed: int) -> np.ndarray:
+    """(num_points, 3) float32 points uniform by area on the mesh; ValueError for a mesh without area."""
+    if len(mesh.faces) == 0 or not np.isfinite(mesh.area) or mesh.area <= 0:
+        raise ValueError(f"mesh has no surface to sample (faces {len(mesh.faces)}, area {mesh.area})")
+    points, _ = trimesh.sample.sample_surface(mesh, num_points, seed=seed)
+    return np.asarray(points, np.float32)
+
+
+def chamfer_x1e3(
+    mesh: trimesh.Trimesh, scene: Scene, num_points: int = EVAL_SURFACE_POINTS, seed: int = EVAL_SEED
+) -> float:
+    """Chamfer distance x 1e3 between ``num_points`` points sampled on ``mesh`` and ``scene.surface``."""
+    sampled = sample_mesh_surface(mesh, num_points, seed)
+    distance = chamfer_distance(jnp.asarray(sampled), jnp.asarray(scene.surface))
+    return 1e3 * float(distance)
+
+
+def summarize(values: Iterable[float]) -> tuple[float, float]:
+    """(mean, population standard deviation) of the values; (nan, nan) when there are none."""
+    values = np.asarray(list(values), np.float64)
+    if values.size == 0:
+        return float("nan"), float("nan")
+    return float(values.mean()), float(values.std())
+
+
+def _group(per_scene: list[dict]) -> dict:
+    mean, std = summarize(entry["cd"] for entry in per_scene)
+    return {"cd_mean": mean, "cd_std": std, "count": len(per_scene)}
+
+
+def evaluate_run(
+    model: TrainedModel,
+    reconstruct: Callable[[TrainedModel, Sequence[Scene]], list],
+    scenes: Sequence[Scene],
+    num_points: int = EVAL_SURFACE_POINTS,
+    seed: int = EVAL_SEED,
+) -> dict:
+    """Reconstructs every scene with ``reconstruct`` and scores it.
+
+    Returns a dict with ``cd_mean``, ``cd_std``, ``per_scene`` ({object_id,
+    deform_id, cd}), ``nominal`` and ``deformed`` (cd_mean, cd_std, count),
+    ``failures`` ({object_id, deform_id, reason}: scenes without a mesh, or whose
+    mesh could not be sampled, never silently dropped), ``params``,
+    ``train_seconds``, ``epochs``, ``units`` and the sampling
+    (``eval_points``, ``eval_seed``).
+    """
+    results = reconstruct(model, scenes)
+    per_scene, failures = [], []
+    for scene, result in zip(scenes, results):
+        if isinstance(result, ReconstructionFailure):
+            failures.append({"object_id": scene.object_id, "deform_id": scene.deform_id,
+                             "reason": result.reason})
+            continue
+        try:
+            cd = chamfer_x1e3(result, scene, num_points, seed)
+        except ValueError as error:
+            failures.append({"object_id": scene.object_id, "deform_id": scene.deform_id,
+                             "reason": str(error)})
+            continue
+        per_scene.append({"object_id": scene.object_id, "deform_id": scene.deform_id, "cd": cd})
+    mean, std = summarize(entry["cd"] for entry in per_scene)
+    return {
+        "units": UNITS,
+        "cd_mean": mean,
+        "cd_std": std,
+        "per_scene": per_scene,
+        "nominal": _group([e for e in per_scene if e["deform_id"] is None]),
+        "deformed": _group([e for e in per_scene if e["deform_id"] is not None]),
+        "failures": failures,
+        "params": model.num_params,
+        "train_seconds": model.train_seconds,
+        "epochs": model.epochs,
+        "eval_points": num_points,
+        "eval_seed": seed,
+    }

@@ -1,0 +1,90 @@
+"""SSD configuration: one flat dataclass with the paper's values as defaults, and presets.
+
+Presets (``preset(name)``):
+  paper  the published schedule (500 epochs, the paper's loss weights and
+         learning rates) with per-step point subsampling sized for a 2-core CPU
+  cpu    the default: the same model and loss, fewer epochs, so that one
+         split trains in a few minutes on a 2-core CPU
+  smoke  a tiny model for tests: seconds on tiny data
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class SSDConfig:
+    """Model, loss and training settings of SSD; saved as JSON beside every run."""
+
+    # --- model (the paper, Sec. IV-B; force encoder as VIRDO) ---
+    object_code_dim: int = 6  # l: size of each object code alpha
+    object_code_init_std: float = 0.1  # alpha ~ N(0, std^2) at init
+    force_code_dim: int = 12  # d: size of the force code z
+    contact_code_dim: int = 4  # PointNet contact code, joined with the 3-d force
+    stn_point_widths: tuple[int, ...] = (64, 128, 1024)  # STN3d per-point layers (max-pooled)
+    stn_head_widths: tuple[int, ...] = (512, 256)  # STN3d layers from the pooled feature to 3x3
+    pointnet_widths: tuple[int, ...] = (64, 128, 64)  # PointNet per-point layers (mean-pooled)
+    hyper_widths: tuple[int, ...] = (128, 128)  # hidden layers of the hyper-network Psi
+    od_width: int = 128  # hidden width of the main network OD
+    od_depth: int = 3  # hidden layers of OD, each modulated (FiLM) by theta = Psi(alpha, z)
+    od_output_init_scale: float = 1e-3  # OD's last layer starts this small: displacement ~ 0
+    film_init_scale: float = 0.1  # Psi's last layer starts this small: FiLM ~ identity
+    max_contact_points: int = 128  # contact sets larger than this are subsampled (fixed rule)
+    # --- loss (the paper, Sec. III-E and IV-B) ---
+    lambda_shape: float = 5e6  # weight of L_vec + L_CD
+    lambda_reg: float = 1e2  # weight of L_alpha + L_w
+    # --- template (the paper, Sec. III-D) ---
+    template_vertices: int = 10_000  # approximate vertex count of the cylinder template
+    template_radius: float = 0.5  # cylinder radius, in the data's normalised frame
+    template_height: float = 2.0  # cylinder length along z (the data's long axis)
+    # --- training (the paper, Sec. IV-B) ---
+    epochs: int = 500  # passes over the training scenes
+    batch_size: int = 16  # scenes per optimiser step (vmapped)
+    lr_object_codes: float = 1e-4  # Adam learning rate of alpha
+    lr_networks: float = 5e-5  # Adam learning rate of F, Psi and OD
+    query_points: int = 512  # query points (on- and off-surface) drawn per scene per step
+    template_points: int = 256  # template vertices drawn per scene per step for L_CD
+    surface_points: int = 256  # GT surface points drawn per scene per step for L_CD
+    trivial_contact_points: int = 0  # size of a nominal scene's random patch; 0 = median contact size
+    checkpoint_every: int = 500  # optimiser steps between checkpoints
+    log_every: int = 25  # optimiser steps between JSONL log lines
+    seed: int = 0  # parameters, batches, point draws and nominal contact patches
+
+
+PRESETS = {
+    "paper": {},
+    "cpu": {"epochs": 150},
+    "smoke": {
+        "stn_point_widths": (8, 16, 32),
+        "stn_head_widths": (16, 8),
+        "pointnet_widths": (8, 16, 8),
+        "hyper_widths": (16,),
+        "od_width": 16,
+        "od_depth": 2,
+        "template_vertices": 600,
+        "epochs": 4,
+        "batch_size": 4,
+        "query_points": 64,
+        "template_points": 64,
+        "surface_points": 64,
+        "checkpoint_every": 4,
+        "log_every": 2,
+    },
+}
+
+
+def preset(name: str, **overrides) -> SSDConfig:
+    """The named preset's config with optional field overrides."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown SSD preset {name!r}; choose from {', '.join(PRESETS)}")
+    return dataclasses.replace(SSDConfig(), **{**PRESETS[name], **overrides})
+
+
+def from_dict(fields: dict) -> SSDConfig:
+    """A config from its saved JSON form (lists back to tuples)."""
+    known = {f.name for f in dataclasses.fields(SSDConfig)}
+    unknown = set(fields) - known
+    if unknown:
+        raise ValueError(f"saved SSD config has unknown fields: {', '.join(sorted(unknown))}")
+    return SSDConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})

@@ -1,0 +1,256 @@
+"""Training SSD on a dataset: input checks, padded device arrays, optimiser, and the run on disk.
+
+A run directory holds (besides ``ssd_jax.training``'s ``config.json``,
+``checkpoints/`` and ``log.jsonl``) ``trivial_contacts.npz``: the contact patch
+of each object's nominal scene (the trivial deformation, zero force at a random
+contact location: the paper, Sec. V-B), needed again to render nominal shapes.
+
+    run = train_ssd(dataset, run_dir, config)           # resumes a run found there
+    run = load_run(run_dir)                             # params + config + patches
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ssd_jax import render, training
+from ssd_jax.data import DataError, Dataset, Scene
+from ssd_jax.ssd import loss as ssd_loss
+from ssd_jax.ssd import model
+from ssd_jax.ssd.config import SSDConfig, from_dict
+
+TRIVIAL_CONTACTS_FILE = "trivial_contacts.npz"
+DEFAULT_TRIVIAL_PATCH = 16  # nominal patch size when the training set has no deformed scene
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """A trained (or partly trained) SSD run read back from its directory."""
+
+    params: dict
+    config: SSDConfig
+    num_objects: int
+    trivial_contacts: dict[int, np.ndarray]  # object id -> (K, 3) nominal contact patch
+    train_seconds: float
+    steps: int
+    epochs: float
+    run_dir: Path
+
+
+def check_training_set(dataset: Dataset) -> None:
+    """Refuses a training set SSD cannot learn from, naming the scene and problem.
+
+    ``Scene`` already refuses NaN/inf fields, empty surfaces, scenes without
+    on-surface points and deformed scenes without contact points; this adds
+    the checks of the set as a whole.
+    """
+    if not isinstance(dataset, Dataset):
+        raise DataError(f"training set must be a Dataset, got {type(dataset).__name__}")
+    if len(dataset) == 0:
+        raise DataError("training set has no scenes")
+    for scene in dataset:
+        if not scene.is_nominal and not np.any(scene.force != 0.0):
+            raise DataError(f"{scene.label}: deformed scene with zero force")
+        if scene.is_nominal and scene.contact.shape[0] != 0:
+            raise DataError(f"{scene.label}: a nominal scene must have no contact points")
+
+
+def trivial_contacts(dataset: Dataset, config: SSDConfig) -> dict[int, np.ndarray]:
+    """The nominal contact patch of every object: its ``k`` on-surface points nearest a random one.
+
+    The centre is drawn from the object's nominal on-surface points (from its
+    first scene if it has no nominal one) with a generator seeded by
+    (config.seed, object id); ``k`` is ``config.trivial_contact_points`` or
+    the median contact count of the deformed scenes.
+    """
+    counts = [s.contact.shape[0] for s in dataset.deformed()]
+    size = config.trivial_contact_points or (int(np.median(counts)) if counts else DEFAULT_TRIVIAL_PATCH)
+    patches = {}
+    for object_id in dataset.object_ids:
+        source = next((s for s in dataset if s.object_id == object_id and s.is_nominal), None)
+        if source is None:
+            source = next(s for s in dataset if s.object_id == object_id)
+        surface_points = source.points[source.on_surface]
+        rng = np.random.default_rng([config.seed, object_id])
+        centre = surface_points[rng.integers(len(surface_points))]
+        nearest = np.argsort(np.sum((surface_points - centre) ** 2, axis=1), kind="stable")
+        patches[object_id] = surface_points[nearest[: min(size, len(surface_points))]]
+    return patches
+
+
+def contact_points(scene: Scene, patches: dict[int, np.ndarray], max_points: int) -> np.ndarray:
+    """The contact set the force encoder sees: the scene's, or the object's trivial patch if nominal.
+
+    Sets larger than ``max_points`` keep ``max_points`` evenly spaced points.
+    """
+    if scene.is_nominal:
+        if scene.object_id in patches:
+            contact = patches[scene.object_id]
+        else:  # an object never seen nominal: any patch serves, the force is zero
+            contact = patches[min(patches)]
+    else:
+        contact = scene.contact
+    if len(contact) > max_points:
+        contact = contact[np.linspace(0, len(contact) - 1, max_points).round().astype(int)]
+    return contact
+
+
+def scene_arrays(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> dict:
+    """Every scene's training arrays, padded to common sizes, as device arrays with a leading scene axis."""
+    scenes = dataset.scenes
+    contacts = [contact_points(s, patches, config.max_contact_points) for s in scenes]
+    contact, contact_mask = render.pad_contacts(contacts, size=max(len(c) for c in contacts))
+
+    def pad(arrays: list[np.ndarray]) -> np.ndarray:
+        out = np.zeros((len(arrays), max(len(a) for a in arrays), 3), np.float32)
+        for k, a in enumerate(arrays):
+            out[k, : len(a)] = a
+        return out
+
+    arrays = {
+        "object_id": np.array([s.object_id for s in scenes], np.int32),
+        "points": pad([s.points for s in scenes]),
+        "closest": pad([s.closest for s in scenes]),
+        "num_points": np.array([len(s.points) for s in scenes], np.int32),
+        "surface": pad([s.surface for s in scenes]),
+        "num_surface": np.array([len(s.surface) for s in scenes], np.int32),
+        "contact": contact,
+        "contact_mask": contact_mask,
+        "force": np.stack([s.force for s in scenes]).astype(np.float32),
+    }
+    return jax.device_put(arrays)
+
+
+def dataset_fingerprint(dataset: Dataset) -> str:
+    """A short hash of the scenes' keys, points and forces: a run is resumed only on the same data."""
+    digest = hashlib.sha256()
+    for scene in dataset:
+        digest.update(repr(scene.key).encode())
+        for array in (scene.points, scene.closest, scene.surface, scene.contact, scene.force):
+            digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def make_optimizer(config: SSDConfig) -> optax.GradientTransformation:
+    """Adam with the paper's two learning rates: object codes vs. F, Psi and OD."""
+    labels = lambda params: {  # noqa: E731
+        part: jax.tree_util.tree_map(lambda _: "codes" if part == "alpha" else "networks", value)
+        for part, value in params.items()
+    }
+    return optax.multi_transform(
+        {"codes": optax.adam(config.lr_object_codes), "networks": optax.adam(config.lr_networks)},
+        labels,
+    )
+
+
+def _batch_loss(config: SSDConfig, params, batch: dict, key: jax.Array):
+    scenes = jax.tree_util.tree_map(lambda a: a[batch["index"]], batch["scenes"])
+    return ssd_loss.loss(params, config, scenes, batch["template"], key)
+
+
+def schedule(num_scenes: int, config: SSDConfig) -> tuple[int, int]:
+    """(steps per epoch, total steps): every epoch visits every scene at least once."""
+    steps_per_epoch = max(1, math.ceil(num_scenes / config.batch_size))
+    return steps_per_epoch, config.epochs * steps_per_epoch
+
+
+def batch_indices(step: int, num_scenes: int, config: SSDConfig) -> np.ndarray:
+    """(batch_size,) int32 scene indices of a step: a fresh permutation per epoch, a pure function of step."""
+    steps_per_epoch, _ = schedule(num_scenes, config)
+    epoch, position = divmod(step, steps_per_epoch)
+    order = np.random.default_rng([config.seed, epoch]).permutation(num_scenes)
+    order = np.resize(order, steps_per_epoch * config.batch_size)
+    return order[position * config.batch_size : (position + 1) * config.batch_size].astype(np.int32)
+
+
+def _run_record(config: SSDConfig, dataset: Dataset) -> dict:
+    """What ``config.json`` holds: the SSD config and the facts of the training set it needs."""
+    return {
+        "ssd": dataclasses.asdict(config),
+        "num_objects": dataset.num_objects,
+        "num_scenes": len(dataset),
+        "data": dataset_fingerprint(dataset),
+    }
+
+
+def _fresh_state(config: SSDConfig, num_objects: int) -> training.TrainState:
+    params = model.init(jax.random.PRNGKey(config.seed), config, num_objects)
+    return training.create_state(params, make_optimizer(config), config.seed + 1)
+
+
+def train_ssd(
+    dataset: Dataset,
+    run_dir: str | Path,
+    config: SSDConfig,
+    fresh: bool = False,
+    progress: bool = True,
+) -> Run:
+    """Trains SSD on every scene of ``dataset`` into ``run_dir`` (resuming a run found there)."""
+    check_training_set(dataset)
+    run_dir = Path(run_dir)
+    num_objects = dataset.num_objects
+    patches = trivial_contacts(dataset, config)
+    state = _fresh_state(config, num_objects)
+    counts = model.count_params(state.params)
+    if progress:
+        print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
+    template = render.cylinder_template(
+        config.template_vertices, config.template_radius, config.template_height
+    )
+    data = scene_arrays(dataset, patches, config)
+    template_vertices = jnp.asarray(template.vertices, jnp.float32)
+    steps_per_epoch, num_steps = schedule(len(dataset), config)
+    step_fn = training.make_train_step(
+        functools.partial(_batch_loss, config), make_optimizer(config)
+    )
+
+    def batches(step: int) -> dict:
+        index = batch_indices(step, len(dataset), config)
+        return {"scenes": data, "template": template_vertices, "index": index}
+
+    record = _run_record(config, dataset)
+    result = training.run_training(
+        state, step_fn, batches, num_steps, run_dir, record,
+        steps_per_epoch=steps_per_epoch, checkpoint_every=config.checkpoint_every,
+        log_every=config.log_every, resume=not fresh, progress=progress, description="SSD",
+    )
+    np.savez(run_dir / TRIVIAL_CONTACTS_FILE, **{str(k): v for k, v in patches.items()})
+    return Run(
+        params=result.state.params, config=config, num_objects=num_objects,
+        trivial_contacts=patches, train_seconds=result.train_seconds, steps=result.steps,
+        epochs=result.epochs, run_dir=run_dir,
+    )
+
+
+def load_run(run_dir: str | Path) -> Run:
+    """The latest checkpoint of an SSD run, with its config and nominal contact patches."""
+    run_dir = Path(run_dir)
+    record = training.load_saved_config(run_dir)
+    if "ssd" not in record:
+        raise ValueError(f"{run_dir}: not an SSD run (its config.json has no 'ssd' section)")
+    config = from_dict(record["ssd"])
+    num_objects = int(record["num_objects"])
+    restored = training.restore_latest(run_dir, _fresh_state(config, num_objects))
+    if restored is None:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint yet")
+    state, train_seconds = restored
+    patches_path = run_dir / TRIVIAL_CONTACTS_FILE
+    if not patches_path.exists():
+        raise FileNotFoundError(f"{patches_path}: missing (the run's nominal contact patches)")
+    with np.load(patches_path) as stored:
+        patches = {int(k): stored[k] for k in stored.files}
+    steps_per_epoch, _ = schedule(int(record["num_scenes"]), config)
+    epochs = int(state.step) / steps_per_epoch
+    return Run(
+        params=state.params, config=config, num_objects=num_objects, trivial_contacts=patches,
+        train_seconds=train_seconds, steps=int(state.step), epochs=epochs, run_dir=run_dir,
+    )

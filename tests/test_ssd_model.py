@@ -1,0 +1,125 @@
+"""Tests of the SSD networks against a NumPy reference and their invariants."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ssd_jax.ssd import config as ssd_config
+from ssd_jax.ssd import model
+
+SMOKE = ssd_config.preset("smoke")
+
+
+def numpy_force_code(params, contact, force):
+    """Reference F on the real contact points only, written out with NumPy loops over layers."""
+    p = jax.tree_util.tree_map(np.asarray, params["force"])
+    relu = lambda x: np.maximum(x, 0.0)  # noqa: E731
+    h = contact.astype(np.float64)
+    for layer in p["stn_points"]:
+        h = relu(h @ layer["kernel"] + layer["bias"])
+    h = h.max(axis=0)
+    for layer in p["stn_head"][:-1]:
+        h = relu(h @ layer["kernel"] + layer["bias"])
+    last = p["stn_head"][-1]
+    transform = (h @ last["kernel"] + last["bias"]).reshape(3, 3) + np.eye(3)
+    h = contact @ transform
+    for layer in p["pointnet"][:-1]:
+        h = relu(h @ layer["kernel"] + layer["bias"])
+    last = p["pointnet"][-1]
+    h = (h @ last["kernel"] + last["bias"]).mean(axis=0)
+    code = relu(h @ p["contact_code"]["kernel"] + p["contact_code"]["bias"])
+    joined = np.concatenate([code, force])
+    return joined @ p["force_code"]["kernel"] + p["force_code"]["bias"]
+
+
+def numpy_displace(params, object_id, z, points):
+    """Reference Psi + FiLM-modulated OD with NumPy."""
+    p = jax.tree_util.tree_map(np.asarray, params)
+    relu = lambda x: np.maximum(x, 0.0)  # noqa: E731
+    h = np.concatenate([p["alpha"][object_id], z])
+    for layer in p["hyper"][:-1]:
+        h = relu(h @ layer["kernel"] + layer["bias"])
+    theta = h @ p["hyper"][-1]["kernel"] + p["hyper"][-1]["bias"]
+    width = p["od"]["output"]["kernel"].shape[0]
+    theta = theta.reshape(-1, 2, width)  # (depth, gamma/beta, width)
+    x = points.astype(np.float64)
+    for depth, layer in enumerate(p["od"]["hidden"]):
+        x = relu((x @ layer["kernel"] + layer["bias"]) * (1 + theta[depth, 0]) + theta[depth, 1])
+    return x @ p["od"]["output"]["kernel"] + p["od"]["output"]["bias"]
+
+
+@pytest.fixture(scope="module")
+def smoke_params():
+    params = model.init(jax.random.PRNGKey(0), SMOKE, num_objects=3)
+    # Larger OD output and FiLM weights than at init, so that the tests see real displacements.
+    params["od"]["output"]["kernel"] = params["od"]["output"]["kernel"] * 1e3
+    params["hyper"][-1]["kernel"] = params["hyper"][-1]["kernel"] * 10
+    return params
+
+
+def test_paper_model_has_about_a_million_parameters():
+    params = model.init(jax.random.PRNGKey(0), ssd_config.preset("paper"), num_objects=6)
+    counts = model.count_params(params)
+    assert counts["alpha"] == 36
+    assert counts["total"] == sum(counts[k] for k in ("alpha", "force", "hyper", "od"))
+    assert 0.9e6 <= counts["total"] <= 1.1e6
+    assert params["alpha"].std() == pytest.approx(0.1, rel=0.5)
+
+
+def test_force_code_and_displace_match_numpy_reference(smoke_params):
+    rng = np.random.default_rng(1)
+    contact = rng.uniform(-1, 1, (7, 3)).astype(np.float32)
+    force = np.array([0.5, -2.0, 1.0], np.float32)
+    z = model.force_code(smoke_params, contact, np.ones(7, bool), force)
+    np.testing.assert_allclose(z, numpy_force_code(smoke_params, contact, force), rtol=1e-4, atol=1e-5)
+    points = rng.uniform(-1, 1, (50, 3)).astype(np.float32)
+    d = model.displace(smoke_params, 2, z, points)
+    np.testing.assert_allclose(d, numpy_displace(smoke_params, 2, np.asarray(z), points), rtol=1e-4, atol=1e-5)
+
+
+def test_padded_contacts_give_the_unpadded_code(smoke_params):
+    rng = np.random.default_rng(2)
+    contact = rng.uniform(-1, 1, (5, 3)).astype(np.float32)
+    force = np.array([1.0, 0.0, -1.0], np.float32)
+    unpadded = model.force_code(smoke_params, contact, np.ones(5, bool), force)
+    padded = np.concatenate([contact, rng.uniform(-50, 50, (11, 3)).astype(np.float32)])
+    mask = np.arange(16) < 5
+    np.testing.assert_allclose(
+        model.force_code(smoke_params, padded, mask, force), unpadded, rtol=1e-5, atol=1e-6
+    )
+    shuffled = rng.permutation(16)
+    np.testing.assert_allclose(
+        model.force_code(smoke_params, padded[shuffled], mask[shuffled], force), unpadded,
+        rtol=1e-5, atol=1e-6,
+    )
+
+
+def test_displace_jit_equals_eager_and_vmap_equals_loop(smoke_params):
+    rng = np.random.default_rng(3)
+    points = jnp.asarray(rng.uniform(-1, 1, (4, 30, 3)), jnp.float32)
+    codes = jnp.asarray(rng.normal(size=(4, SMOKE.force_code_dim)), jnp.float32)
+    ids = jnp.array([0, 1, 2, 1])
+    eager = model.displace(smoke_params, ids[0], codes[0], points[0])
+    jitted = jax.jit(model.displace)(smoke_params, ids[0], codes[0], points[0])
+    np.testing.assert_allclose(jitted, eager, rtol=1e-5, atol=1e-6)
+    batched = jax.vmap(model.displace, in_axes=(None, 0, 0, 0))(smoke_params, ids, codes, points)
+    looped = np.stack([model.displace(smoke_params, ids[k], codes[k], points[k]) for k in range(4)])
+    np.testing.assert_allclose(batched, looped, rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(eager))) > 1e-3  # a real displacement, not a trivially zero one
+
+
+def test_displacement_is_about_zero_at_init():
+    params = model.init(jax.random.PRNGKey(4), ssd_config.preset("paper"), num_objects=6)
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-1, 1, (500, 3)).astype(np.float32)
+    contact = rng.uniform(-1, 1, (20, 3)).astype(np.float32)
+    for object_id, force in [(0, np.zeros(3)), (5, np.array([3.0, -4.0, 1.0]))]:
+        z = model.force_code(params, contact, np.ones(20, bool), force.astype(np.float32))
+        d = model.displace(params, object_id, z, points)
+        assert float(jnp.max(jnp.linalg.norm(d, axis=-1))) < 0.02
+
+
+def test_init_refuses_no_objects():
+    with pytest.raises(ValueError, match="num_objects"):
+        model.init(jax.random.PRNGKey(0), SMOKE, num_objects=0)
