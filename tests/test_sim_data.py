@@ -101,7 +101,9 @@ def test_contact_points_lie_on_the_pushed_face(tiny):
         for index, case in enumerate(simulation.load_cases):
             scene = dataset.scene(simulation.object_id, case.deform_id)
             assert len(scene.contact) >= TINY.min_contact
-            mesh = trimesh.Trimesh(simulation.states[1 + index], simulation.surface.faces, process=False)
+            mesh = trimesh.Trimesh(
+                simulation.states[1 + index], simulation.surface.faces, process=False
+            )
             _, distance, _ = trimesh.proximity.closest_point(mesh, scene.contact.astype(np.float64))
             assert distance.max() < 1e-5
             radius = TINY.patch_radius / simulation.scale

@@ -104,13 +104,17 @@ def test_mirrored_load_gives_mirrored_answer(strip):
     """A load at x0 with components (Fx, Fy, Fz) against its mirror image at -x0, (-Fx, Fy, Fz)."""
     force = np.array([0.8, -1.0, 0.3])
     right = strip.traction_load(top_patch(strip, 0.0025, 0.17, 0.006), force)
-    left = strip.traction_load(top_patch(strip, -0.0025, 0.17, 0.006), force * np.array([-1.0, 1.0, 1.0]))
+    left = strip.traction_load(
+        top_patch(strip, -0.0025, 0.17, 0.006), force * np.array([-1.0, 1.0, 1.0])
+    )
     right_field = strip.displacement_at_vertices(strip.solve(right))
     left_field = strip.displacement_at_vertices(strip.solve(left))
     mirror = mirror_index(strip.tet_mesh.vertices)
     assert np.abs(right_field - left_field).max() > 1e-3 * np.abs(right_field).max()
     np.testing.assert_allclose(
-        left_field[mirror] * np.array([-1.0, 1.0, 1.0]), right_field, atol=1e-9 * np.abs(right_field).max()
+        left_field[mirror] * np.array([-1.0, 1.0, 1.0]),
+        right_field,
+        atol=1e-9 * np.abs(right_field).max(),
     )
 
 

@@ -55,7 +55,9 @@ def test_utensil_surface_is_closed_outward_and_mirror_symmetric(utensil):
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     _, uses = np.unique(edges, axis=0, return_counts=True)
     assert np.all(uses == 2)  # watertight, no through-holes or cracks
-    assert enclosed_volume(surface.rest_vertices, faces) == pytest.approx(tet_volumes(mesh).sum(), rel=1e-9)
+    assert enclosed_volume(surface.rest_vertices, faces) == pytest.approx(
+        tet_volumes(mesh).sum(), rel=1e-9
+    )
     assert np.all(triangle_areas(surface.rest_vertices, faces) > 0)
     mirrored = mesh.vertices * np.array([-1.0, 1.0, 1.0])
     gap = np.linalg.norm(mirrored[:, None] - mesh.vertices[None], axis=2).min(axis=1)
@@ -68,4 +70,6 @@ def test_bowl_dips_below_the_rim():
     top = mesh.layer == mesh.num_layers
     assert mesh.vertices[top, 1].min() < -0.5 * spoon.bowl_depth
     handle = mesh.vertices[:, 2] < spoon.grip_length
-    assert np.abs(mesh.vertices[handle & top, 1]).max() == pytest.approx(0.5 * spoon.thickness_at(np.array([0.0]))[0], rel=0.2)
+    assert np.abs(mesh.vertices[handle & top, 1]).max() == pytest.approx(
+        0.5 * spoon.thickness_at(np.array([0.0]))[0], rel=0.2
+    )

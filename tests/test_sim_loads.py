@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ssd_jax.sim.dataset import PRESETS, STREAM_LOADS, _rng
+from ssd_jax.sim.dataset import PRESETS, object_load_cases
 from ssd_jax.sim.geometry import utensils
 from ssd_jax.sim.loads import MAX_TANGENTIAL_ANGLE, face_directions, make_load_cases
 
@@ -11,14 +11,7 @@ from ssd_jax.sim.loads import MAX_TANGENTIAL_ANGLE, face_directions, make_load_c
 @pytest.fixture(scope="module")
 def paper_cases():
     preset = PRESETS["paper"]
-    by_name = {u.name: u for u in utensils()}
-    return [
-        make_load_cases(
-            i, preset.num_deformations, preset.force_range, by_name[name].blade_t_range(),
-            _rng(0, i, STREAM_LOADS),
-        )
-        for i, name in enumerate(preset.utensil_names)
-    ]
+    return [object_load_cases(preset, i, seed=0) for i in range(len(preset.utensil_names))]
 
 
 def test_paper_ids_are_virdo_numbered(paper_cases):
@@ -67,8 +60,15 @@ def test_contact_centres_cover_the_blade(paper_cases):
         assert np.ptp(centres[:, 1]) > 0.4 * (t_end - t_start) and np.ptp(centres[:, 0]) > 0.4
 
 
-def test_load_cases_are_deterministic():
-    first = make_load_cases(2, 24, (1.0, 5.0), (0.5, 1.0), np.random.default_rng([7, 2]))
-    second = make_load_cases(2, 24, (1.0, 5.0), (0.5, 1.0), np.random.default_rng([7, 2]))
-    for a, b in zip(first, second):
+def test_load_cases_are_deterministic_per_seed():
+    first = object_load_cases(PRESETS["paper"], 2, seed=7)
+    second = object_load_cases(PRESETS["paper"], 2, seed=7)
+    other = object_load_cases(PRESETS["paper"], 2, seed=8)
+    for a, b, c in zip(first, second, other):
         assert np.array_equal(a.force, b.force) and a.centre_st == b.centre_st
+        assert not np.array_equal(a.force, c.force)
+
+
+def test_make_load_cases_numbers_from_the_object():
+    cases = make_load_cases(3, 6, (1.0, 2.0), (0.5, 1.0), np.random.default_rng(0))
+    assert [c.deform_id for c in cases] == list(range(18, 24))

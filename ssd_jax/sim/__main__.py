@@ -15,7 +15,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from ssd_jax.data import save
 from ssd_jax.sim.dataset import PRESETS, simulate
 
@@ -23,10 +22,16 @@ SUFFIXES = {"npz": (".npz",), "virdo": (".pickle", ".pkl")}
 
 
 def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m ssd_jax.sim", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, type=Path, help="output file (.npz, or .pickle for virdo)")
+    parser = argparse.ArgumentParser(
+        prog="python -m ssd_jax.sim", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "--out", required=True, type=Path, help="output file (.npz, or .pickle for virdo)"
+    )
     parser.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="dataset size")
-    parser.add_argument("--seed", default=0, type=int, help="random seed of load cases and sampling")
+    parser.add_argument(
+        "--seed", default=0, type=int, help="random seed of load cases and sampling"
+    )
     parser.add_argument("--preview", type=Path, help="directory for PNG pictures of every object")
     parser.add_argument("--format", default="npz", choices=sorted(SUFFIXES), help="file format")
     arguments = parser.parse_args(argv)

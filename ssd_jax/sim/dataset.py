@@ -79,17 +79,36 @@ ALL_UTENSILS = tuple(u.name for u in utensils())
 
 PRESETS = {
     "paper": Preset(
-        name="paper", utensil_names=ALL_UTENSILS, num_deformations=24, cells=(6, 64, 2),
-        num_on_surface=7000, num_near=8000, num_uniform=6000, num_surface=25000,
+        name="paper",
+        utensil_names=ALL_UTENSILS,
+        num_deformations=24,
+        cells=(6, 64, 2),
+        num_on_surface=7000,
+        num_near=8000,
+        num_uniform=6000,
+        num_surface=25000,
     ),
     "small": Preset(
-        name="small", utensil_names=("turner", "palette_knife", "deep_spoon"), num_deformations=8,
-        cells=(4, 32, 2), num_on_surface=3000, num_near=3000, num_uniform=3000, num_surface=8000,
+        name="small",
+        utensil_names=("turner", "palette_knife", "deep_spoon"),
+        num_deformations=8,
+        cells=(4, 32, 2),
+        num_on_surface=3000,
+        num_near=3000,
+        num_uniform=3000,
+        num_surface=8000,
     ),
     "tiny": Preset(
-        name="tiny", utensil_names=("turner", "deep_spoon"), num_deformations=4, cells=(2, 12, 1),
-        num_on_surface=500, num_near=500, num_uniform=300, num_surface=1000,
-        patch_radius=0.012, min_contact=16,
+        name="tiny",
+        utensil_names=("turner", "deep_spoon"),
+        num_deformations=4,
+        cells=(2, 12, 1),
+        num_on_surface=500,
+        num_near=500,
+        num_uniform=300,
+        num_surface=1000,
+        patch_radius=0.012,
+        min_contact=16,
     ),
 }
 
@@ -132,6 +151,18 @@ def _rng(seed: int, object_id: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([seed, object_id, stream])
 
 
+def object_load_cases(preset: Preset, object_id: int, seed: int) -> tuple[LoadCase, ...]:
+    """The load cases of object ``object_id`` of a preset; made without solving anything."""
+    utensil = {u.name: u for u in utensils()}[preset.utensil_names[object_id]]
+    return make_load_cases(
+        object_id,
+        preset.num_deformations,
+        preset.force_range,
+        utensil.blade_t_range(),
+        _rng(seed, object_id, STREAM_LOADS),
+    )
+
+
 def patch_facets(body: ElasticBody, utensil: Utensil, case: LoadCase, radius: float) -> np.ndarray:
     """Mesh facets of the contact disc: boundary facets of the pressed face within ``radius``.
 
@@ -153,23 +184,26 @@ def patch_facets(body: ElasticBody, utensil: Utensil, case: LoadCase, radius: fl
     return facets[inside]
 
 
-def simulate_object(object_id: int, utensil: Utensil, preset: Preset, seed: int) -> ObjectSimulation:
-    """Meshes, solves and normalises one object (steps 1-3 of the module docstring)."""
+def simulate_object(object_id: int, preset: Preset, seed: int) -> ObjectSimulation:
+    """Meshes, solves and normalises object ``object_id`` of a preset (steps 1-3 above)."""
+    utensil = {u.name: u for u in utensils()}[preset.utensil_names[object_id]]
     mesh = utensil_mesh(utensil, *preset.cells)
     grip = utensil.grip_length
     body = ElasticBody(mesh, REFERENCE_MODULUS, utensil.poisson_ratio, lambda x: x[2] < grip)
-    cases = make_load_cases(
-        object_id, preset.num_deformations, preset.force_range, utensil.blade_t_range(),
-        _rng(seed, object_id, STREAM_LOADS),
-    )
+    cases = object_load_cases(preset, object_id, seed)
     patches = [patch_facets(body, utensil, case, preset.patch_radius) for case in cases]
     loads = np.stack([body.traction_load(p, c.force) for p, c in zip(patches, cases)], axis=1)
     reference = body.solve(loads)  # (N, k)
     surface = body.surface()
     reference_max = np.array(
-        [np.linalg.norm(reference[surface.vertex_dofs, i], axis=-1).max() for i in range(len(cases))]
+        [
+            np.linalg.norm(reference[surface.vertex_dofs, i], axis=-1).max()
+            for i in range(len(cases))
+        ]
     )
-    youngs_modulus = REFERENCE_MODULUS * reference_max.max() / (preset.target_deflection * utensil.length)
+    youngs_modulus = (
+        REFERENCE_MODULUS * reference_max.max() / (preset.target_deflection * utensil.length)
+    )
     displacement = reference * (REFERENCE_MODULUS / youngs_modulus)
     states_m = np.stack(
         [surface.rest_vertices]
@@ -199,15 +233,27 @@ def scene_of_state(simulation: ObjectSimulation, state: int, preset: Preset, see
     faces = simulation.surface.faces
     rng = _rng(seed, simulation.object_id, state)
     query = sample_query_points(
-        vertices, faces, preset.num_on_surface, preset.num_near, preset.num_uniform,
-        preset.near_sigmas, rng,
+        vertices,
+        faces,
+        preset.num_on_surface,
+        preset.num_near,
+        preset.num_uniform,
+        preset.near_sigmas,
+        rng,
     )
     dense, _ = sample_surface(vertices, faces, preset.num_surface, rng)
     if state == 0:
         return Scene(
-            object_id=simulation.object_id, deform_id=None, points=query.points, sdf=query.sdf,
-            normals=query.normals, closest=query.closest, surface=dense,
-            contact=np.zeros((0, 3)), force=np.zeros(3), scale=simulation.scale,
+            object_id=simulation.object_id,
+            deform_id=None,
+            points=query.points,
+            sdf=query.sdf,
+            normals=query.normals,
+            closest=query.closest,
+            surface=dense,
+            contact=np.zeros((0, 3)),
+            force=np.zeros(3),
+            scale=simulation.scale,
         )
     case = simulation.load_cases[state - 1]
     patch = simulation.patch_faces[state - 1]
@@ -217,9 +263,16 @@ def scene_of_state(simulation: ObjectSimulation, state: int, preset: Preset, see
         extra, _ = sample_surface(vertices, faces, preset.min_contact - len(contact), rng, patch)
         contact = np.concatenate([contact, extra])
     return Scene(
-        object_id=simulation.object_id, deform_id=case.deform_id, points=query.points,
-        sdf=query.sdf, normals=query.normals, closest=query.closest, surface=dense,
-        contact=contact, force=case.force, scale=simulation.scale,
+        object_id=simulation.object_id,
+        deform_id=case.deform_id,
+        points=query.points,
+        sdf=query.sdf,
+        normals=query.normals,
+        closest=query.closest,
+        surface=dense,
+        contact=contact,
+        force=case.force,
+        scale=simulation.scale,
     )
 
 
@@ -228,13 +281,12 @@ def simulate(
 ) -> tuple[Dataset, tuple[ObjectSimulation, ...]]:
     """The dataset of a preset and seed, with each object's finite-element results."""
     config = get_preset(preset)
-    by_name = {u.name: u for u in utensils()}
     total = len(config.utensil_names) * (config.num_deformations + 2)
     scenes, simulations = [], []
     with tqdm(total=total, desc=f"simulating '{preset}'", unit="step", disable=not progress) as bar:
         for object_id, name in enumerate(config.utensil_names):
             bar.set_postfix_str(f"{name}: finite elements")
-            simulation = simulate_object(object_id, by_name[name], config, seed)
+            simulation = simulate_object(object_id, config, seed)
             simulations.append(simulation)
             bar.update(1)
             bar.set_postfix_str(f"{name}: sampling")

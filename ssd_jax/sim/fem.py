@@ -15,7 +15,7 @@ nodes, so the deformed surface follows the quadratic displacement field.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse.linalg
@@ -34,7 +34,6 @@ from skfem.helpers import ddot, div, sym_grad
 from skfem.models.elasticity import lame_parameters
 
 from ssd_jax.sim.geometry import TetMesh
-
 
 # P2 gradients are linear on straight-sided tetrahedra: degree-2 quadrature integrates the
 # stiffness exactly (scikit-fem's default, degree 4, gives the same matrix at 2.5x the cost).
@@ -93,11 +92,14 @@ class ElasticBody:
         self.tet_mesh = mesh
         self.youngs_modulus = float(youngs_modulus)
         self.poisson_ratio = float(poisson_ratio)
-        self.mesh = MeshTet(np.ascontiguousarray(mesh.vertices.T), np.ascontiguousarray(mesh.tets.T))
+        self.mesh = MeshTet(
+            np.ascontiguousarray(mesh.vertices.T), np.ascontiguousarray(mesh.tets.T)
+        )
         self.element = ElementVector(ElementTetP2())
         self.basis = Basis(self.mesh, self.element, intorder=STIFFNESS_QUADRATURE_ORDER)
         self.stiffness = asm(
-            isotropic_elasticity(*lame_parameters(self.youngs_modulus, self.poisson_ratio)), self.basis
+            isotropic_elasticity(*lame_parameters(self.youngs_modulus, self.poisson_ratio)),
+            self.basis,
         ).tocsr()
         clamped = np.asarray(is_clamped(self.basis.doflocs), dtype=bool)
         if not clamped.any():
@@ -153,7 +155,9 @@ class ElasticBody:
         """Displacements (N,) or (N, k) for load vectors (N,) or (N, k); zero on the clamp."""
         loads = np.asarray(loads, dtype=np.float64)
         displacement = np.zeros_like(loads)
-        displacement[self.free_dofs] = self._factor.solve(np.ascontiguousarray(loads[self.free_dofs]))
+        displacement[self.free_dofs] = self._factor.solve(
+            np.ascontiguousarray(loads[self.free_dofs])
+        )
         return displacement
 
     def support_reaction(self, displacement: np.ndarray, load: np.ndarray) -> np.ndarray:
@@ -174,7 +178,9 @@ class ElasticBody:
         points = mesh.p.T
         owner = mesh.f2t[0, facets]
         opposite = self._opposite_vertices(owner, tri)
-        normal = np.cross(points[tri[:, 1]] - points[tri[:, 0]], points[tri[:, 2]] - points[tri[:, 0]])
+        normal = np.cross(
+            points[tri[:, 1]] - points[tri[:, 0]], points[tri[:, 2]] - points[tri[:, 0]]
+        )
         inward = np.einsum("ij,ij->i", normal, points[opposite] - points[tri[:, 0]]) > 0
         tri[inward] = tri[inward][:, [0, 2, 1]]
         vertex_ids = np.unique(tri)
@@ -191,11 +197,15 @@ class ElasticBody:
             [np.stack(f, axis=1) for f in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))]
         )
         parent = np.tile(facets, 4)
-        rest = np.concatenate([points[vertex_ids], points[mesh.edges[:, unique_edges]].mean(axis=0)])
+        rest = np.concatenate(
+            [points[vertex_ids], points[mesh.edges[:, unique_edges]].mean(axis=0)]
+        )
         dofs = np.concatenate(
             [self.basis.nodal_dofs[:, vertex_ids].T, self.basis.edge_dofs[:, unique_edges].T]
         )
-        return SurfaceMesh(rest, faces.astype(np.int64), dofs.astype(np.int64), parent.astype(np.int64))
+        return SurfaceMesh(
+            rest, faces.astype(np.int64), dofs.astype(np.int64), parent.astype(np.int64)
+        )
 
     def _opposite_vertices(self, tets: np.ndarray, tri: np.ndarray) -> np.ndarray:
         """(B,) the vertex of each tetrahedron that is not on its facet."""

@@ -84,7 +84,9 @@ class Utensil:
         """y of the mid-surface: -depth (1 - rho^2)^2 inside the bowl's ellipse, 0 outside."""
         if self.bowl_depth == 0.0:
             return np.zeros_like(x)
-        rho_sq = (x / self.bowl_half_width) ** 2 + ((z - self.bowl_centre_z) / self.bowl_half_length) ** 2
+        rho_sq = (x / self.bowl_half_width) ** 2 + (
+            (z - self.bowl_centre_z) / self.bowl_half_length
+        ) ** 2
         return -self.bowl_depth * np.clip(1.0 - rho_sq, 0.0, None) ** 2
 
     def planform(self, s: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -221,7 +223,9 @@ def _ellipse_outline(
 ) -> tuple[tuple[float, float], ...]:
     """Outline points: the neck's polyline, then the larger of it and a bowl ellipse up to its centre."""
     neck_z, neck_w = np.asarray(neck, dtype=np.float64).T
-    z = np.concatenate([neck_z[neck_z < centre_z - half_length], np.linspace(centre_z - half_length, centre_z, 13)])
+    z = np.concatenate(
+        [neck_z[neck_z < centre_z - half_length], np.linspace(centre_z - half_length, centre_z, 13)]
+    )
     ellipse = half_width * np.sqrt(np.clip(1.0 - ((z - centre_z) / half_length) ** 2, 0.0, None))
     width = np.maximum(np.interp(z, neck_z, neck_w), ellipse)
     return tuple((float(a), float(b)) for a, b in zip(z, width))
@@ -234,19 +238,25 @@ def utensils() -> tuple[Utensil, ...]:
             name="turner",
             outline=((0.0, 0.011), (0.12, 0.010), (0.15, 0.030), (0.24, 0.038)),
             thickness=((0.0, 0.007), (0.12, 0.006), (0.15, 0.0024), (0.252, 0.0024)),
-            tip_depth=0.012, blade_start=0.15, grip_length=0.07,
+            tip_depth=0.012,
+            blade_start=0.15,
+            grip_length=0.07,
         ),
         Utensil(
             name="palette_knife",
             outline=((0.0, 0.010), (0.11, 0.009), (0.125, 0.014), (0.235, 0.015)),
             thickness=((0.0, 0.008), (0.11, 0.008), (0.125, 0.0016), (0.25, 0.0016)),
-            tip_depth=0.015, blade_start=0.125, grip_length=0.07,
+            tip_depth=0.015,
+            blade_start=0.125,
+            grip_length=0.07,
         ),
         Utensil(
             name="tapered_spatula",
             outline=((0.0, 0.012), (0.11, 0.011), (0.14, 0.029), (0.235, 0.017)),
             thickness=((0.0, 0.006), (0.11, 0.006), (0.14, 0.0032), (0.243, 0.0018)),
-            tip_depth=0.008, blade_start=0.14, grip_length=0.07,
+            tip_depth=0.008,
+            blade_start=0.14,
+            grip_length=0.07,
         ),
         Utensil(
             name="deep_spoon",
@@ -254,8 +264,13 @@ def utensils() -> tuple[Utensil, ...]:
                 ((0.0, 0.008), (0.12, 0.007), (0.155, 0.005), (0.2, 0.005)), 0.195, 0.022, 0.036
             ),
             thickness=((0.0, 0.005), (0.12, 0.005), (0.155, 0.0022), (0.231, 0.0022)),
-            tip_depth=0.036, blade_start=0.159, grip_length=0.07,
-            bowl_depth=0.011, bowl_centre_z=0.195, bowl_half_width=0.0225, bowl_half_length=0.037,
+            tip_depth=0.036,
+            blade_start=0.159,
+            grip_length=0.07,
+            bowl_depth=0.011,
+            bowl_centre_z=0.195,
+            bowl_half_width=0.0225,
+            bowl_half_length=0.037,
         ),
         Utensil(
             name="round_spoon",
@@ -263,8 +278,13 @@ def utensils() -> tuple[Utensil, ...]:
                 ((0.0, 0.010), (0.11, 0.008), (0.15, 0.006), (0.2, 0.006)), 0.18, 0.026, 0.028
             ),
             thickness=((0.0, 0.0045), (0.11, 0.0045), (0.15, 0.0026), (0.208, 0.0026)),
-            tip_depth=0.028, blade_start=0.152, grip_length=0.07,
-            bowl_depth=0.005, bowl_centre_z=0.18, bowl_half_width=0.0265, bowl_half_length=0.0285,
+            tip_depth=0.028,
+            blade_start=0.152,
+            grip_length=0.07,
+            bowl_depth=0.005,
+            bowl_centre_z=0.18,
+            bowl_half_width=0.0265,
+            bowl_half_length=0.0285,
         ),
         Utensil(
             name="flat_paddle",
@@ -272,6 +292,8 @@ def utensils() -> tuple[Utensil, ...]:
                 ((0.0, 0.013), (0.13, 0.011), (0.16, 0.012), (0.25, 0.012)), 0.215, 0.030, 0.05
             ),
             thickness=((0.0, 0.009), (0.13, 0.008), (0.165, 0.0035), (0.265, 0.0030)),
-            tip_depth=0.05, blade_start=0.165, grip_length=0.08,
+            tip_depth=0.05,
+            blade_start=0.165,
+            grip_length=0.08,
         ),
     )

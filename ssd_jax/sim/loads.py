@@ -53,7 +53,9 @@ class LoadCase:
         return float(np.linalg.norm(self.force))
 
 
-def stratified_magnitudes(count: int, low: float, high: float, rng: np.random.Generator) -> np.ndarray:
+def stratified_magnitudes(
+    count: int, low: float, high: float, rng: np.random.Generator
+) -> np.ndarray:
     """(count,) distinct magnitudes, one per log-uniform stratum of [low, high], shuffled."""
     if not 0 < low < high:
         raise ValueError(f"stratified_magnitudes: need 0 < low < high, got {low}, {high}")
@@ -69,7 +71,8 @@ def face_directions(count: int, rng: np.random.Generator) -> np.ndarray:
     tilt = MAX_TANGENTIAL_ANGLE * np.sqrt(rng.uniform(size=count))
     azimuth = rng.uniform(0.0, 2.0 * np.pi, size=count)
     return np.stack(
-        [np.sin(tilt) * np.cos(azimuth), signs * np.cos(tilt), np.sin(tilt) * np.sin(azimuth)], axis=1
+        [np.sin(tilt) * np.cos(azimuth), signs * np.cos(tilt), np.sin(tilt) * np.sin(azimuth)],
+        axis=1,
     )
 
 

@@ -17,11 +17,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from ssd_jax.data import Dataset  # noqa: E402
-from ssd_jax.sim.dataset import ObjectSimulation  # noqa: E402
+from ssd_jax.data import Dataset
+from ssd_jax.sim.dataset import ObjectSimulation
 
 ARROW_LENGTH = 0.35  # normalised length of the arrow of an object's largest force
 
@@ -37,7 +37,9 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
     """Writes the preview figure of one object to ``path`` (PNG)."""
     nominal = simulation.states[0]
     cases = _shown_cases(simulation)
-    figure, axes = plt.subplots(1 + len(cases), 1, figsize=(10.0, 2.6 * (1 + len(cases))), sharex=True)
+    figure, axes = plt.subplots(
+        1 + len(cases), 1, figsize=(10.0, 2.6 * (1 + len(cases))), sharex=True
+    )
     top = axes[0]
     top.scatter(nominal[:, 2], nominal[:, 0], s=0.3, c="0.5")
     for case in simulation.load_cases:
@@ -47,7 +49,8 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
     top.set(
         title=f"object {simulation.object_id} {simulation.utensil.name}: nominal seen along y; "
         f"contact centres (orange u_y > 0, blue u_y < 0); E = {simulation.youngs_modulus / 1e9:.2f} GPa",
-        ylabel="x", ylim=(-0.35, 0.35),
+        ylabel="x",
+        ylim=(-0.35, 0.35),
     )
     top.set_aspect("equal")
     largest = max(case.magnitude for case in simulation.load_cases)
@@ -61,15 +64,18 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
         anchor = scene.contact.mean(axis=0)
         start = anchor - case.force / largest * ARROW_LENGTH  # the arrow ends at the patch
         axis.annotate(
-            "", xy=(anchor[2], anchor[1]), xytext=(start[2], start[1]),
-            arrowprops=dict(arrowstyle="-|>", color="red", lw=1.5),
+            "",
+            xy=(anchor[2], anchor[1]),
+            xytext=(start[2], start[1]),
+            arrowprops={"arrowstyle": "-|>", "color": "red", "lw": 1.5},
         )
         percent = 100.0 * simulation.max_displacement[index] / simulation.utensil.length
         axis.set(
             title=f"side view, deformation {case.deform_id}: F = {np.round(case.force, 2).tolist()} N "
             f"(|F| = {case.magnitude:.2f} N), max displacement "
             f"{1e3 * simulation.max_displacement[index]:.1f} mm ({percent:.1f} % of length)",
-            ylabel="y", ylim=(-0.35, 0.35),
+            ylabel="y",
+            ylim=(-0.35, 0.35),
         )
         axis.set_aspect("equal")
     axes[-1].set(xlabel="z", xlim=(-1, 1))

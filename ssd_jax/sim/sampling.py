@@ -70,7 +70,9 @@ def sample_surface(
     areas = triangle_areas(vertices, faces[candidates])
     cumulative = np.cumsum(areas)
     chosen = candidates[
-        np.minimum(np.searchsorted(cumulative, rng.uniform(0, cumulative[-1], count)), len(areas) - 1)
+        np.minimum(
+            np.searchsorted(cumulative, rng.uniform(0, cumulative[-1], count)), len(areas) - 1
+        )
     ]
     root = np.sqrt(rng.uniform(size=count))
     second = rng.uniform(size=count)
@@ -114,7 +116,9 @@ def sample_query_points(
     oversampled = int(1.05 * num_near) + 8
     near_points, _ = sample_surface(vertices, faces, oversampled, rng)
     sigma = np.asarray(near_sigmas, dtype=np.float64)[np.arange(oversampled) % len(near_sigmas)]
-    near_points = np.clip(near_points + sigma[:, None] * rng.normal(size=(oversampled, 3)), -1.0, 1.0)
+    near_points = np.clip(
+        near_points + sigma[:, None] * rng.normal(size=(oversampled, 3)), -1.0, 1.0
+    )
     uniform_points = rng.uniform(-1.0, 1.0, size=(int(1.05 * num_uniform) + 8, 3))
 
     chosen = []
@@ -122,7 +126,9 @@ def sample_query_points(
         distance, face, closest = signed_distance(candidates, vertices, faces)
         keep = np.flatnonzero(np.abs(distance) >= MIN_OFF_SURFACE_DISTANCE)[:wanted]
         if len(keep) < wanted:
-            raise RuntimeError(f"sample_query_points: only {len(keep)} of {wanted} off-surface points")
+            raise RuntimeError(
+                f"sample_query_points: only {len(keep)} of {wanted} off-surface points"
+            )
         chosen.append((candidates[keep], distance[keep], face[keep], closest[keep]))
     off_points, off_sdf, off_face, off_closest = (np.concatenate(parts) for parts in zip(*chosen))
     offset = off_points - off_closest
