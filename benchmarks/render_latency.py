@@ -125,7 +125,7 @@ def bench_virdo(preset: str, resolutions, repeats: int) -> list[dict]:
     """VIRDO dense grid evaluation of the deformed SDF + marching cubes, per resolution."""
     config = virdo_config.get(preset)
     networks = VirdoNetworks(config)
-    params = networks.init(jax.random.PRNGKey(0), num_objects=6)
+    params = networks.init(0, num_objects=6)
     object_weights = jax.jit(networks.object_weights)(params, params["object_codes"][0])
     force_code, _ = jax.jit(networks.force_code)(
         params, jnp.zeros((64, 3)), jnp.ones(64, bool), jnp.ones(3)
