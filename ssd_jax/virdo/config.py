@@ -62,10 +62,12 @@ class VirdoConfig:
     # --- rendering (VIRDO: sdf_meshing.create_mesh) ---
     mesh_resolution: int = 256  # marching-cubes grid points per axis over [-1, 1]^3
     render_chunk: int = 65_536  # grid points evaluated per jitted call
-    keep_largest_component: bool = True  # keep the largest connected piece of the mesh
+    keep_largest_component: bool = False  # keep only the largest piece (VIRDO keeps every piece)
+    narrow_band: bool = False  # evaluate the SDF exactly only near its zero level set (see
+    # marching.evaluate_narrow_band); False = the dense grid VIRDO evaluates
 
     # --- bookkeeping ---
-    checkpoint_every: int = 50  # epochs between checkpoints (and at each stage's end)
+    checkpoint_every: int = 1000  # optimiser steps between checkpoints (and at each stage's end)
     log_every: int = 1  # epochs between JSONL log lines
 
     def __post_init__(self):
@@ -120,12 +122,13 @@ def cpu() -> VirdoConfig:
     return dataclasses.replace(
         paper(),
         preset="cpu",
-        pretrain_epochs=300,
-        main_epochs=4,
+        pretrain_epochs=500,
+        main_epochs=5,
         points_per_step=2048,
         pretrain_stop_chamfer=None,
         mesh_resolution=128,
-        checkpoint_every=25,
+        narrow_band=True,
+        checkpoint_every=300,
     )
 
 
@@ -142,7 +145,7 @@ def smoke() -> VirdoConfig:
         points_per_step=256,
         pretrain_stop_chamfer=None,
         mesh_resolution=24,
-        checkpoint_every=1,
+        checkpoint_every=10,
     )
 
 

@@ -96,9 +96,16 @@ def value_and_point_gradient(function, points: jax.Array):
 
 
 def _cosine(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
-    """Row-wise cosine similarity (N, 3), (N, 3) -> (N,), as torch.nn.functional.cosine_similarity."""
-    norms = jnp.maximum(jnp.linalg.norm(a, axis=-1), eps) * jnp.maximum(jnp.linalg.norm(b, axis=-1), eps)
-    return jnp.sum(a * b, axis=-1) / norms
+    """Row-wise cosine similarity (N, 3), (N, 3) -> (N,), as torch.nn.functional.cosine_similarity.
+
+    Norms are clamped below at ``eps`` before the square root, so a zero
+    gradient (all ReLUs off) has a finite derivative.
+    """
+
+    def norm(v):
+        return jnp.sqrt(jnp.maximum(jnp.sum(v * v, axis=-1), eps**2))
+
+    return jnp.sum(a * b, axis=-1) / (norm(a) * norm(b))
 
 
 def sdf_terms(
@@ -156,11 +163,9 @@ def main_loss(
     object_weights = networks.object_weights(params, object_code)
     deform_weights = networks.deform_weights(params, force_code, object_code)
 
-    def sdf_and_displacement(points):
-        sdf, displacement = networks.deformed_sdf(object_weights, deform_weights, points)
-        return sdf, displacement
-
-    (pred_sdf, displacement), pullback = jax.vjp(sdf_and_displacement, batch.points)
+    (pred_sdf, displacement), pullback = jax.vjp(
+        lambda x: networks.deformed_sdf(object_weights, deform_weights, x), batch.points
+    )
     (gradients,) = pullback((jnp.ones_like(pred_sdf), jnp.zeros_like(displacement)))
     stats = sdf_terms(pred_sdf, gradients, batch, config)
 
@@ -173,7 +178,7 @@ def main_loss(
     stats["loss/cd"] = config.k_cd * chamfer_sum
     sq_norm = jnp.sum(jnp.where(real[:, None], displacement**2, 0.0))
     sampled = jnp.maximum(jnp.sum(real.astype(sq_norm.dtype)), 1.0)
-    stats["loss/disp"] = jnp.sqrt(sq_norm * batch.scene_points / sampled + 1e-12)
+    stats["loss/disp"] = jnp.sqrt(jnp.maximum(sq_norm * batch.scene_points / sampled, 1e-12))
     stats["loss/hypo"] = config.k_hypo * (mean_square(deform_weights) + mean_square(object_weights))
     stats["loss/emb"] = config.k_emb * (
         jnp.mean(force_code**2) + jnp.mean(object_code**2) + jnp.mean(contact_code**2)

@@ -42,15 +42,83 @@ def evaluate_on_grid(sdf_fn: SdfFn, resolution: int, chunk: int) -> np.ndarray:
 
     ``sdf_fn`` should be jitted; it always receives (chunk, 3) arrays.
     """
-    points = grid_points(resolution)
+    return _evaluate_points(sdf_fn, grid_points(resolution), chunk).reshape((resolution,) * 3)
+
+
+def _evaluate_points(sdf_fn: SdfFn, points: np.ndarray, chunk: int) -> np.ndarray:
+    """(P, 3) -> (P,) float32, in calls of exactly ``chunk`` points (the last one padded)."""
     total = points.shape[0]
-    chunk = min(chunk, total)
     num_chunks = -(-total // chunk)
     padded = np.zeros((num_chunks * chunk, 3), np.float32)
     padded[:total] = points
     values = [sdf_fn(jnp.asarray(padded[i * chunk : (i + 1) * chunk])) for i in range(num_chunks)]
-    flat = np.concatenate([np.asarray(v) for v in values])[:total]
-    return flat.reshape(resolution, resolution, resolution)
+    return np.concatenate([np.asarray(v) for v in values])[:total].astype(np.float32)
+
+
+def _separable_upsample(coarse: np.ndarray, coarse_index: np.ndarray, resolution: int) -> np.ndarray:
+    """Trilinear interpolation of values at grid indices ``coarse_index`` (per axis) to every index."""
+    fine = np.arange(resolution)
+    values = coarse
+    for axis in range(3):
+        values = np.apply_along_axis(lambda line: np.interp(fine, coarse_index, line), axis, values)
+    return values.astype(np.float32)
+
+
+def _cell_lookup(coarse_index: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """For each fine index along an axis: the coarse cell it lies in, and the cell on its left
+    (the same cell except on a cell boundary, which two cells share)."""
+    fine = np.arange(resolution)
+    num_cells = len(coarse_index) - 1
+    cell = np.clip(np.searchsorted(coarse_index, fine, side="right") - 1, 0, num_cells - 1)
+    on_boundary = np.isin(fine, coarse_index)
+    left = np.where(on_boundary, np.maximum(cell - 1, 0), cell)
+    return cell, left
+
+
+def evaluate_narrow_band(
+    sdf_fn: SdfFn, resolution: int, chunk: int, stride: int = 4, band_factor: float = 2.0
+) -> np.ndarray:
+    """SDF values on the grid, evaluated exactly only near the zero level set.
+
+    The SDF is first evaluated every ``stride`` grid points (and on the last
+    one). A coarse cell is *active* when its corners change sign or one has
+    |sdf| <= ``band_factor`` x the cell's diagonal (a true SDF has every
+    corner of a cell the surface crosses within one diagonal of it). Every
+    grid point of an active cell is evaluated exactly; the others, all
+    farther from the surface, get the trilinear interpolation of their
+    cell's corners, which has the corners' sign. Marching cubes then gives
+    the mesh of the dense grid wherever the SDF is within ``band_factor`` of
+    a distance; a learned SDF that is not (steep floaters between coarse
+    points) can be missed, so VIRDO's own schedule (``paper``) uses the
+    dense grid. Returns (resolution,)*3 float32, axis 0 = x.
+    """
+    coarse_index = np.unique(np.r_[np.arange(0, resolution, stride), resolution - 1])
+    axis = np.linspace(-1.0, 1.0, resolution, dtype=np.float32)
+    coarse_axis = axis[coarse_index]
+    coarse_points = np.stack(np.meshgrid(coarse_axis, coarse_axis, coarse_axis, indexing="ij"), -1)
+    coarse = _evaluate_points(sdf_fn, coarse_points.reshape(-1, 3), chunk).reshape(
+        (len(coarse_index),) * 3
+    )
+    corners = np.stack(
+        [coarse[i : i + coarse.shape[0] - 1, j : j + coarse.shape[1] - 1, k : k + coarse.shape[2] - 1]
+         for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    )
+    spacing = 2.0 / (resolution - 1)
+    band = band_factor * np.sqrt(3.0) * stride * spacing
+    sign_change = (corners.min(0) < 0.0) & (corners.max(0) > 0.0)
+    active = (np.abs(corners).min(0) <= band) | sign_change
+    values = _separable_upsample(coarse, coarse_index, resolution)
+    cell, left = _cell_lookup(coarse_index, resolution)
+    fine_active = np.zeros((resolution,) * 3, bool)
+    for ix in (cell, left):
+        for iy in (cell, left):
+            for iz in (cell, left):
+                fine_active |= active[np.ix_(ix, iy, iz)]
+    where = np.nonzero(fine_active)
+    if where[0].size:
+        points = np.stack([axis[where[0]], axis[where[1]], axis[where[2]]], -1)
+        values[where] = _evaluate_points(sdf_fn, points, chunk)
+    return values
 
 
 def _largest_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -97,7 +165,12 @@ def render(
     resolution: int,
     chunk: int,
     keep_largest_component: bool = False,
+    narrow_band: bool = False,
 ) -> trimesh.Trimesh | ReconstructionFailure:
-    """Marching cubes of ``sdf_fn`` on the ``resolution``^3 grid over [-1, 1]^3."""
-    values = evaluate_on_grid(sdf_fn, resolution, chunk)
+    """Marching cubes of ``sdf_fn`` on the ``resolution``^3 grid over [-1, 1]^3 (the SDF
+    evaluated densely, or only near its zero level set with ``narrow_band``)."""
+    if narrow_band:
+        values = evaluate_narrow_band(sdf_fn, resolution, chunk)
+    else:
+        values = evaluate_on_grid(sdf_fn, resolution, chunk)
     return mesh_from_grid(values, object_id, deform_id, keep_largest_component)

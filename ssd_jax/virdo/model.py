@@ -42,38 +42,12 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ssd_jax.virdo.config import VirdoConfig
 
 Params = Any
 PARTS = ("object_codes", "object_net", "deform_net", "force_net")
-
-
-def _uniform(bound: float):
-    """Initializer U(-bound, bound), any shape."""
-
-    def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
-
-    return init
-
-
-def _kaiming_normal(scale: float = 1.0):
-    """Kaiming normal for ReLU on fan-in (std sqrt(2 / fan_in)), times ``scale``."""
-    return nn.initializers.variance_scaling(2.0 * scale**2, "fan_in", "normal")
-
-
-_TORCH_DEFAULT_KERNEL = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
-
-
-def _torch_default_dense(features: int, fan_in: int, name: str | None = None) -> nn.Dense:
-    """Dense with PyTorch's default Linear/Conv1d init: U(+-1/sqrt(fan_in)) weights and bias."""
-    return nn.Dense(
-        features,
-        kernel_init=_TORCH_DEFAULT_KERNEL,
-        bias_init=_uniform(1.0 / math.sqrt(fan_in)),
-        name=name,
-    )
 
 
 class ReluMLP(nn.Module):
@@ -106,30 +80,17 @@ def main_net_shapes(in_features: int, features: Sequence[int]) -> dict[str, dict
 class HyperHead(nn.Module):
     """One hyper-network head: code -> one main-net parameter, flattened.
 
-    Linear(in -> hidden) + ReLU -> Linear(hidden -> numel). ``output_bias_bound``
-    is the half-width of the last layer's uniform bias init.
+    Linear(in -> hidden) + ReLU -> Linear(hidden -> numel); submodules
+    ``hidden`` and ``output``.
     """
 
     numel: int
     hidden: int
-    in_features: int
-    output_bias_bound: float
-    last_layer_scale: float
 
     @nn.compact
     def __call__(self, code: jax.Array) -> jax.Array:
-        hidden = nn.Dense(
-            self.hidden,
-            kernel_init=_kaiming_normal(),
-            bias_init=_uniform(1.0 / math.sqrt(self.in_features)),
-            name="hidden",
-        )(code)
-        return nn.Dense(
-            self.numel,
-            kernel_init=_kaiming_normal(self.last_layer_scale),
-            bias_init=_uniform(self.output_bias_bound),
-            name="output",
-        )(nn.relu(hidden))
+        hidden = nn.relu(nn.Dense(self.hidden, name="hidden")(code))
+        return nn.Dense(self.numel, name="output")(hidden)
 
 
 class HyperNetwork(nn.Module):
@@ -141,28 +102,22 @@ class HyperNetwork(nn.Module):
 
     main_in: int
     main_features: Sequence[int]
-    in_features: int
     hidden: int
-    last_layer_scale: float
 
     @nn.compact
     def __call__(self, code: jax.Array) -> dict:
         generated = {}
         for layer, shapes in main_net_shapes(self.main_in, self.main_features).items():
-            fan_in = shapes["kernel"][0]
             generated[layer] = {}
             for name, shape in shapes.items():
-                bias_bound = 1.0 / fan_in if name == "kernel" else 1.0 / self.hidden
-                head = HyperHead(
-                    numel=math.prod(shape),
-                    hidden=self.hidden,
-                    in_features=self.in_features,
-                    output_bias_bound=bias_bound,
-                    last_layer_scale=self.last_layer_scale,
-                    name=f"{layer}_{name}",
-                )
+                head = HyperHead(math.prod(shape), self.hidden, name=head_name(layer, name))
                 generated[layer][name] = head(code).reshape(shape)
         return generated
+
+
+def head_name(layer: str, param: str) -> str:
+    """Name of the head that generates ``param`` ('kernel'/'bias') of main-net ``layer``."""
+    return f"{layer}_{param}"
 
 
 def _masked_max(values: jax.Array, mask: jax.Array) -> jax.Array:
@@ -182,12 +137,12 @@ class STN3d(nn.Module):
     @nn.compact
     def __call__(self, points: jax.Array, mask: jax.Array) -> jax.Array:
         x = points
-        for width, fan_in in ((64, 3), (128, 64), (1024, 128)):
-            x = nn.relu(_torch_default_dense(width, fan_in)(x))
+        for width in (64, 128, 1024):
+            x = nn.relu(nn.Dense(width)(x))
         x = _masked_max(x, mask)
-        x = nn.relu(_torch_default_dense(512, 1024)(x))
-        x = nn.relu(_torch_default_dense(256, 512)(x))
-        x = _torch_default_dense(9, 256)(x)
+        x = nn.relu(nn.Dense(512)(x))
+        x = nn.relu(nn.Dense(256)(x))
+        x = nn.Dense(9)(x)
         return x.reshape(3, 3) + jnp.eye(3, dtype=x.dtype)
 
 
@@ -206,15 +161,13 @@ class ForceEncoder(nn.Module):
     def __call__(self, contact: jax.Array, contact_mask: jax.Array, force: jax.Array):
         transform = STN3d(name="stn")(contact, contact_mask)
         x = contact @ transform
-        x = nn.relu(_torch_default_dense(64, 3)(x))
-        x = nn.relu(_torch_default_dense(128, 64)(x))
-        x = _torch_default_dense(64, 128)(x)
+        x = nn.relu(nn.Dense(64)(x))
+        x = nn.relu(nn.Dense(128)(x))
+        x = nn.Dense(64)(x)
         pooled = _masked_mean(x, contact_mask)
-        contact_code = nn.relu(_torch_default_dense(self.contact_code_size, 64, "contact")(pooled))
+        contact_code = nn.relu(nn.Dense(self.contact_code_size, name="contact")(pooled))
         joined = jnp.concatenate([contact_code, force.astype(contact_code.dtype)])
-        force_code = _torch_default_dense(
-            self.force_code_size, self.contact_code_size + 3, "force"
-        )(joined)
+        force_code = nn.Dense(self.force_code_size, name="force")(joined)
         return force_code, contact_code
 
 
@@ -244,39 +197,55 @@ class VirdoNetworks:
 
     @property
     def object_hyper(self) -> HyperNetwork:
-        c = self.config
-        return HyperNetwork(3, self.sdf_features, c.object_code_size, c.hyper_hidden, c.last_layer_scale)
+        return HyperNetwork(3, self.sdf_features, self.config.hyper_hidden)
 
     @property
     def deform_hyper(self) -> HyperNetwork:
-        c = self.config
-        return HyperNetwork(
-            3,
-            self.deform_features,
-            c.force_code_size + c.object_code_size,
-            c.hyper_hidden,
-            c.last_layer_scale,
-        )
+        return HyperNetwork(3, self.deform_features, self.config.hyper_hidden)
 
     @property
     def force_encoder(self) -> ForceEncoder:
         return ForceEncoder(self.config.contact_code_size, self.config.force_code_size)
 
-    def init(self, key: jax.Array, num_objects: int) -> Params:
-        """A fresh parameter pytree (see the module docstring) for ``num_objects`` objects."""
+    def layout(self, num_objects: int) -> Params:
+        """The parameter pytree as ShapeDtypeStructs (traced only: nothing runs or is allocated)."""
         c = self.config
-        k_codes, k_object, k_deform, k_force = jax.random.split(key, 4)
-        object_code = jnp.zeros((c.object_code_size,))
-        deform_code = jnp.zeros((c.force_code_size + c.object_code_size,))
-        contact = jnp.zeros((4, 3))
-        return {
-            "object_codes": 0.1 * jax.random.normal(k_codes, (num_objects, c.object_code_size)),
-            "object_net": self.object_hyper.init(k_object, object_code)["params"],
-            "deform_net": self.deform_hyper.init(k_deform, deform_code)["params"],
-            "force_net": self.force_encoder.init(
-                k_force, contact, jnp.ones(4, bool), jnp.zeros(3)
-            )["params"],
+
+        def init_all(key):
+            keys = jax.random.split(key, 3)
+            return {
+                "object_codes": jnp.zeros((num_objects, c.object_code_size)),
+                "object_net": self.object_hyper.init(keys[0], jnp.zeros(c.object_code_size))["params"],
+                "deform_net": self.deform_hyper.init(
+                    keys[1], jnp.zeros(c.force_code_size + c.object_code_size)
+                )["params"],
+                "force_net": self.force_encoder.init(
+                    keys[2], jnp.zeros((4, 3)), jnp.ones(4, bool), jnp.zeros(3)
+                )["params"],
+            }
+
+        return jax.eval_shape(init_all, jax.random.PRNGKey(0))
+
+    def init(self, seed: int, num_objects: int) -> Params:
+        """A fresh parameter pytree (see the module docstring) for ``num_objects`` objects.
+
+        Drawn on the host with numpy (compiling some 200 random initializers
+        would take longer than drawing 52M numbers), then put on the device.
+        """
+        c = self.config
+        layout = self.layout(num_objects)
+        rng = np.random.default_rng(seed)
+        params = {
+            "object_codes": 0.1 * rng.standard_normal((num_objects, c.object_code_size)),
+            "object_net": _init_hyper(
+                layout["object_net"], main_net_shapes(3, self.sdf_features), c.last_layer_scale, rng
+            ),
+            "deform_net": _init_hyper(
+                layout["deform_net"], main_net_shapes(3, self.deform_features), c.last_layer_scale, rng
+            ),
+            "force_net": _init_torch_default(layout["force_net"], rng),
         }
+        return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
 
     def object_weights(self, params: Params, object_code: jax.Array) -> dict:
         """Object code (6,) -> the object SDF main net's parameter pytree."""
@@ -305,6 +274,48 @@ class VirdoNetworks:
         return self.sdf(object_weights, points + displacement), displacement
 
 
+def _uniform(rng: np.random.Generator, shape: tuple, bound: float) -> np.ndarray:
+    return rng.uniform(-bound, bound, size=shape).astype(np.float32)
+
+
+def _kaiming_normal(rng: np.random.Generator, shape: tuple, scale: float = 1.0) -> np.ndarray:
+    """Kaiming normal for ReLU on fan-in: N(0, 2 / fan_in) x scale^2; kernel shape (fan_in, fan_out)."""
+    return (scale * math.sqrt(2.0 / shape[0]) * rng.standard_normal(shape)).astype(np.float32)
+
+
+def _init_hyper(layout: dict, main_shapes: dict, last_layer_scale: float, rng) -> dict:
+    """VIRDO's hyper-network init: per head, a Kaiming-normal hidden layer with PyTorch's default
+    bias, and a Kaiming-normal x ``last_layer_scale`` output layer whose bias is U(+-1/fan_in of
+    the main-net layer) for a generated weight and U(+-1/hidden) for a generated bias."""
+    params = {}
+    for layer, shapes in main_shapes.items():
+        for name in shapes:
+            head = layout[head_name(layer, name)]
+            hidden_kernel, output_kernel = head["hidden"]["kernel"].shape, head["output"]["kernel"].shape
+            code_size, hidden = hidden_kernel
+            bound = 1.0 / shapes["kernel"][0] if name == "kernel" else 1.0 / hidden
+            params[head_name(layer, name)] = {
+                "hidden": {
+                    "kernel": _kaiming_normal(rng, hidden_kernel),
+                    "bias": _uniform(rng, (hidden,), 1.0 / math.sqrt(code_size)),
+                },
+                "output": {
+                    "kernel": _kaiming_normal(rng, output_kernel, last_layer_scale),
+                    "bias": _uniform(rng, (output_kernel[1],), bound),
+                },
+            }
+    return params
+
+
+def _init_torch_default(layout: dict, rng) -> dict:
+    """PyTorch's default Linear/Conv1d init for every Dense in ``layout``: U(+-1/sqrt(fan_in))."""
+    if "kernel" in layout:
+        fan_in, fan_out = layout["kernel"].shape
+        bound = 1.0 / math.sqrt(fan_in)
+        return {"kernel": _uniform(rng, (fan_in, fan_out), bound), "bias": _uniform(rng, (fan_out,), bound)}
+    return {name: _init_torch_default(child, rng) for name, child in layout.items()}
+
+
 def count_parameters(tree) -> int:
     """Number of scalars in a pytree of arrays or ShapeDtypeStructs."""
     return int(sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(tree)))
@@ -312,8 +323,7 @@ def count_parameters(tree) -> int:
 
 def parameter_counts(config: VirdoConfig, num_objects: int) -> dict[str, int]:
     """Parameters per part and ``total``, counted from shapes without allocating them."""
-    networks = VirdoNetworks(config)
-    shapes = jax.eval_shape(lambda key: networks.init(key, num_objects), jax.random.PRNGKey(0))
+    shapes = VirdoNetworks(config).layout(num_objects)
     counts = {part: count_parameters(shapes[part]) for part in PARTS}
     counts["total"] = sum(counts.values())
     return counts

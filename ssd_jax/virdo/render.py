@@ -36,16 +36,30 @@ def _sdf_programs(networks: VirdoNetworks):
     return nominal, deformed
 
 
+@functools.lru_cache(maxsize=8)
+def _weight_programs(networks: VirdoNetworks):
+    """Jitted generators of the main nets' weights: (params, object_id[, contact, mask, force])."""
+
+    def object_weights(params, object_id):
+        return networks.object_weights(params, params["object_codes"][object_id])
+
+    def deform_weights(params, object_id, contact, contact_mask, force):
+        force_code, _ = networks.force_code(params, contact, contact_mask, force)
+        return networks.deform_weights(params, force_code, params["object_codes"][object_id])
+
+    return jax.jit(object_weights), jax.jit(deform_weights)
+
+
 def render_nominal(
     networks: VirdoNetworks, params: Params, object_id: int, resolution: int, chunk: int,
-    keep_largest_component: bool = False,
+    keep_largest_component: bool = False, narrow_band: bool = False,
 ) -> trimesh.Trimesh | ReconstructionFailure:
     """Marching cubes of object ``object_id``'s nominal SDF."""
     nominal_fn, _ = _sdf_programs(networks)
-    weights = networks.object_weights(params, params["object_codes"][object_id])
+    weights = _weight_programs(networks)[0](params, object_id)
     return render(
         lambda points: nominal_fn(weights, points), object_id, None, resolution, chunk,
-        keep_largest_component,
+        keep_largest_component, narrow_band,
     )
 
 
@@ -64,28 +78,28 @@ def render_scene(
     if scene.is_nominal:
         return render_nominal(
             networks, params, scene.object_id, config.mesh_resolution, config.render_chunk,
-            config.keep_largest_component,
+            config.keep_largest_component, config.narrow_band,
         )
     if len(scene.contact) == 0:
         return ReconstructionFailure(scene.object_id, scene.deform_id, "no contact points")
     _, deformed_fn = _sdf_programs(networks)
-    object_code = params["object_codes"][scene.object_id]
-    force_code, _ = networks.force_code(
-        params, jnp.asarray(scene.contact), jnp.ones(len(scene.contact), bool), jnp.asarray(scene.force)
+    object_weights_fn, deform_weights_fn = _weight_programs(networks)
+    object_weights = object_weights_fn(params, scene.object_id)
+    contact = jnp.asarray(scene.contact)
+    deform_weights = deform_weights_fn(
+        params, scene.object_id, contact, jnp.ones(len(contact), bool), jnp.asarray(scene.force)
     )
-    object_weights = networks.object_weights(params, object_code)
-    deform_weights = networks.deform_weights(params, force_code, object_code)
     return render(
         lambda points: deformed_fn(object_weights, deform_weights, points),
         scene.object_id, scene.deform_id, config.mesh_resolution, config.render_chunk,
-        config.keep_largest_component,
+        config.keep_largest_component, config.narrow_band,
     )
 
 
 def reconstruct(
-    model: TrainedModel, scenes: Sequence[Scene], progress: bool = True
+    model: TrainedModel, scenes: Sequence[Scene], progress: bool = False
 ) -> list[trimesh.Trimesh | ReconstructionFailure]:
-    """One mesh (or failure) per scene; prints the mean rendering time per shape."""
+    """One mesh (or failure) per scene; with ``progress``, a bar and the time per shape."""
     if model.method != "virdo":
         raise ValueError(f"virdo.reconstruct got a model of method {model.method!r}")
     networks = VirdoNetworks(model.config)
@@ -94,7 +108,7 @@ def reconstruct(
         start = time.perf_counter()
         results.append(render_scene(networks, model.params, scene))
         seconds.append(time.perf_counter() - start)
-    if seconds:
+    if progress and seconds:
         print(
             f"VIRDO rendering at {model.config.mesh_resolution}^3: {np.mean(seconds):.2f} s per shape "
             f"(median {np.median(seconds):.2f} s, {len(seconds)} shapes, first includes compilation)"

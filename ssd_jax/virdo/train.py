@@ -114,7 +114,7 @@ def _pretrain(networks, params, nominal_scenes, run_dir: Path, seed, fresh, prog
         result = training.run_training(
             state, step_fn, lambda step: {"data": packed, "index": jnp.int32(step % per_epoch)},
             target * per_epoch, run_dir, run_config, steps_per_epoch=per_epoch,
-            checkpoint_every=config.checkpoint_every * per_epoch, log_every=config.log_every * per_epoch,
+            checkpoint_every=config.checkpoint_every, log_every=config.log_every * per_epoch,
             resume=not (fresh and epochs_done == 0), progress=progress, description="virdo pretrain",
         )
         state = result.state
@@ -154,7 +154,7 @@ def _main_train(networks, params, nominal_scenes, deformed_scenes, run_dir, seed
         lambda step: {"data": packed, "nominal": nominal, "frozen": frozen,
                       "index": jnp.int32(step % per_epoch)},
         config.main_epochs * per_epoch, run_dir, _run_config(config, "main", seed, deformed_scenes),
-        steps_per_epoch=per_epoch, checkpoint_every=config.checkpoint_every * per_epoch,
+        steps_per_epoch=per_epoch, checkpoint_every=config.checkpoint_every,
         log_every=config.log_every * per_epoch, resume=not fresh, progress=progress,
         description="virdo main",
     )
@@ -180,7 +180,7 @@ def fit(
         + ", ".join(f"{part} {count:,}" for part, count in counts.items() if part != "total")
         + f"; total {counts['total']:,} ({counts['total'] / 1e6:.2f}M)"
     )
-    params = networks.init(jax.random.PRNGKey(seed), num_objects)
+    params = networks.init(seed, num_objects)
     nominal_scenes = [s for s in train.scenes if s.is_nominal]
     deformed_scenes = [s for s in train.scenes if not s.is_nominal]
     shape_params, pretrain_seconds, pretrain_epochs = _pretrain(
