@@ -34,7 +34,7 @@ from ssd_jax.sim.loads import LoadCase, make_load_cases
 from ssd_jax.sim.sampling import sample_query_points, sample_surface
 
 # Bump when the generated data changes, so stale caches are not reused.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 REFERENCE_MODULUS = 1.0e9  # Pa, the modulus the load cases are first solved at
 NORMALISED_EXTENT = 0.9  # the largest half-extent of an object maps to this (margin to 1)
 MIN_PATCH_FACETS = 3
@@ -71,8 +71,8 @@ class Preset:
     near_sigmas: tuple[float, ...] = (0.005, 0.02, 0.08)
     patch_radius: float = 0.008
     min_contact: int = 32
-    force_range: tuple[float, float] = (1.5, 5.0)
-    target_deflection: float = 0.14
+    force_range: tuple[float, float] = (2.0, 5.0)
+    target_deflection: float = 0.15
 
 
 ALL_UTENSILS = tuple(u.name for u in utensils())

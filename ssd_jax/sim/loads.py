@@ -26,7 +26,7 @@ import numpy as np
 MAX_TANGENTIAL_ANGLE = np.deg2rad(35.0)
 # Contact centres: |s| up to this, t over this fraction of the blade, measured from its tip end.
 CENTRE_MAX_ABS_S = 0.55
-CENTRE_BLADE_FRACTION = (0.4, 0.95)
+CENTRE_BLADE_FRACTION = (0.45, 0.97)
 
 
 @dataclasses.dataclass(frozen=True)
