@@ -36,13 +36,13 @@ import numpy as np
 from tqdm import tqdm
 
 from ssd_jax.data import Dataset, Scene, load
+from ssd_jax.evaluate import EVAL_SEED, EVAL_SURFACE_POINTS, chamfer_x1e3
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 
 METHODS = ("ssd", "virdo")
 METHOD_CHOICES = METHODS + ("all",)
 UNITS = "chamfer x 1e3"
 RESULTS_ROOT = Path("results")
-EVAL_SEED = 0  # the metric's sampling seed: fixed, independent of the training seed
 RECONSTRUCT_CHUNK = 16  # scenes per reconstruct call (one progress-bar step)
 
 
@@ -60,8 +60,8 @@ class ExperimentPreset:
 
 
 EXPERIMENT_PRESETS = {
-    "paper": ExperimentPreset("paper", "paper", 5, 10_000, 3, 2, 20),
-    "cpu": ExperimentPreset("cpu", "paper", 5, 10_000, 3, 2, 20),
+    "paper": ExperimentPreset("paper", "paper", 5, EVAL_SURFACE_POINTS, 3, 2, 20),
+    "cpu": ExperimentPreset("cpu", "paper", 5, EVAL_SURFACE_POINTS, 3, 2, 20),
     # The simulator's tiny data has 2 objects x 4 deformations: withhold one force, target object 1.
     "smoke": ExperimentPreset("smoke", "tiny", 1, 500, 2, 1, 3),
 }
@@ -205,9 +205,7 @@ def write_json(document: dict, path: Path) -> None:
 
 
 def evaluate_scene(mesh, scene: Scene, num_points: int) -> float | ReconstructionFailure:
-    """Chamfer x 1e3 of one reconstruction, or a failure if the mesh cannot be measured."""
-    from ssd_jax.evaluate import chamfer_x1e3
-
+    """Chamfer x 1e3 of one reconstruction (sampling seed EVAL_SEED), or a failure if unmeasurable."""
     if len(mesh.faces) == 0 or not mesh.area > 0.0:
         return ReconstructionFailure(scene.object_id, scene.deform_id, "empty mesh (no surface area)")
     cd = float(chamfer_x1e3(mesh, scene, num_points=num_points, seed=EVAL_SEED))

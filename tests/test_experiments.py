@@ -31,7 +31,7 @@ from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from tests.helpers import make_forces, make_sphere_scene
 
 OFFSET = 0.1  # the oracle's spheres are this much larger than the truth
-NUM_OBJECTS, NUM_DEFORMATIONS = 3, 6
+NUM_OBJECTS, NUM_DEFORMATIONS = 3, 4
 METHOD_KEYS = {"cd_mean", "cd_std", "per_scene", "failures", "num_failures", "num_test_scenes",
                "params", "train_seconds", "epochs", "preset", "run_dir", "wall_seconds"}
 TOP_KEYS = {"experiment", "split", "units", "methods", "options", "preset", "seed", "data",
@@ -40,14 +40,14 @@ TOP_KEYS = {"experiment", "split", "units", "methods", "options", "preset", "see
 
 
 def dense_sphere_dataset() -> Dataset:
-    """3 sphere objects x (nominal + 6 forces), 3,000 GT surface points each."""
+    """3 sphere objects x (nominal + 4 forces), 2,000 GT surface points each."""
     rng = np.random.default_rng(0)
     scenes = []
     for obj in range(NUM_OBJECTS):
-        scenes.append(make_sphere_scene(obj, None, np.zeros(3), rng, num_surface=1500))
+        scenes.append(make_sphere_scene(obj, None, np.zeros(3), rng, num_surface=1000))
         for j, force in enumerate(make_forces(NUM_DEFORMATIONS, rng)):
             scenes.append(make_sphere_scene(obj, obj * NUM_DEFORMATIONS + j, force, rng,
-                                            num_surface=1500))
+                                            num_surface=1000))
     return Dataset(tuple(scenes))
 
 
@@ -79,18 +79,35 @@ class OracleSpheres:
         return outputs
 
 
-@pytest.fixture
-def sphere_data(tmp_path) -> tuple[Path, Dataset]:
+@pytest.fixture(scope="module")
+def oracle_results(tmp_path_factory):
+    """Every experiment once with oracle methods on sphere scenes, in one results/ folder.
+
+    VIRDO's oracle fails on deformations 1 and 5; the force_gen highest run is
+    repeated with --fresh to check that the run folder is reused.
+    """
+    root = tmp_path_factory.mktemp("oracle")
     dataset = dense_sphere_dataset()
-    return save(dataset, tmp_path / "spheres.npz"), dataset
-
-
-@pytest.fixture
-def oracles(monkeypatch) -> dict:
-    """Both method names served by oracles; VIRDO's fails on deformations 0 and 7."""
-    methods = {"ssd": OracleSpheres("ssd"), "virdo": OracleSpheres("virdo", fail_deform_ids={0, 7})}
-    monkeypatch.setattr(common, "load_method", lambda name: methods[name])
-    return methods
+    data = save(dataset, root / "spheres.npz")
+    methods = {"ssd": OracleSpheres("ssd"), "virdo": OracleSpheres("virdo", {1, 5})}
+    argv = ["--preset", "smoke", "--data", str(data), "--quiet"]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(root)
+        patch.setattr(common, "load_method", lambda name: methods[name])
+        documents = {
+            "highest": force_gen.main(["--split", "highest"] + argv),
+            "direction": force_gen.main(["--split", "direction", "--method", "all"] + argv),
+            "known": shape_recon.main(argv),
+            "no_deformed": object_gen.main(["--k", "0", "--target", "2"] + argv)[0],
+            "k2": object_gen.main(["--k", "2", "--target", "2"] + argv)[0],
+            "k3_all": object_gen.main(["--k", "3", "--target", "all"] + argv),
+            "efficiency": efficiency.main(argv),
+        }
+        fit_calls = methods["ssd"].fit_calls
+        documents["highest_again"] = force_gen.main(["--split", "highest", "--fresh"] + argv)
+        documents["refits"] = methods["ssd"].fit_calls - fit_calls
+        documents["report"] = report.main([]).read_text()
+    return root, dataset, documents
 
 
 def keys_of(entries) -> set:
@@ -127,11 +144,10 @@ def check_schema(document: dict, out_dir: Path, num_test: int, methods: tuple[st
     assert all((out_dir / path).is_file() for path in document["figures"])
 
 
-def test_force_gen_highest_with_oracle(sphere_data, oracles, tmp_path):
-    path, dataset = sphere_data
-    out = tmp_path / "highest"
-    document = force_gen.main(["--split", "highest", "--preset", "smoke", "--data", str(path),
-                               "--out", str(out), "--quiet"])
+def test_force_gen_highest_with_oracle(oracle_results):
+    root, dataset, documents = oracle_results
+    document = documents["highest_again"]
+    out = root / "results" / "force_gen" / "highest"
     # Brute force: the smoke preset withholds the one largest force of every object.
     expected = set()
     for obj in range(NUM_OBJECTS):
@@ -150,14 +166,22 @@ def test_force_gen_highest_with_oracle(sphere_data, oracles, tmp_path):
     assert f"{entry['cd_mean']:.4g} ± {entry['cd_std']:.4g}" in table
 
 
-def test_failures_are_listed_and_counted(sphere_data, oracles, tmp_path):
-    path, dataset = sphere_data
-    out = tmp_path / "direction"
-    document = force_gen.main(["--split", "direction", "--method", "all", "--preset", "smoke",
-                               "--data", str(path), "--out", str(out), "--quiet"])
+def test_rerun_keeps_the_run_folder(oracle_results):
+    _, _, documents = oracle_results
+    first, again = documents["highest"], documents["highest_again"]
+    assert first["methods"]["ssd"]["run_dir"] == again["methods"]["ssd"]["run_dir"] == "runs/ssd"
+    assert documents["refits"] == 1
+    assert [e["cd"] for e in first["methods"]["ssd"]["per_scene"]] == pytest.approx(
+        [e["cd"] for e in again["methods"]["ssd"]["per_scene"]])
+
+
+def test_failures_are_listed_and_counted(oracle_results):
+    root, dataset, documents = oracle_results
+    document = documents["direction"]
+    out = root / "results" / "force_gen" / "direction"
     test_keys = {s.key for s in dataset.deformed() if s.force[1] < 0}
     check_schema(document, out, len(test_keys), ("ssd", "virdo"))
-    failed_ids = {d for _, d in test_keys} & {0, 7}
+    failed_ids = {d for _, d in test_keys} & {1, 5}
     assert failed_ids, "the fixture must make some test scene fail"
     virdo = document["methods"]["virdo"]
     assert {f["deform_id"] for f in virdo["failures"]} == failed_ids
@@ -167,22 +191,10 @@ def test_failures_are_listed_and_counted(sphere_data, oracles, tmp_path):
     assert f"({len(failed_ids)} failed)" in (out / "table.md").read_text()
 
 
-def test_rerun_reuses_the_run_directory(sphere_data, oracles, tmp_path):
-    path, _ = sphere_data
-    argv = ["--split", "lowest", "--preset", "smoke", "--data", str(path), "--out",
-            str(tmp_path / "lowest"), "--quiet"]
-    first = force_gen.main(argv)
-    second = force_gen.main(argv + ["--fresh"])
-    assert first["methods"]["ssd"]["run_dir"] == second["methods"]["ssd"]["run_dir"] == "runs/ssd"
-    assert (tmp_path / "lowest" / "runs" / "ssd").is_dir()
-    assert oracles["ssd"].fit_calls == 2
-
-
-def test_shape_recon_reports_nominal_and_deformed_apart(sphere_data, oracles, tmp_path):
-    path, dataset = sphere_data
-    out = tmp_path / "known"
-    document = shape_recon.main(["--preset", "smoke", "--data", str(path), "--out", str(out),
-                                 "--quiet"])
+def test_shape_recon_reports_nominal_and_deformed_apart(oracle_results):
+    root, dataset, documents = oracle_results
+    document = documents["known"]
+    out = root / "results" / "shape_recon" / "known"
     check_schema(document, out, len(dataset), ("ssd",))
     entry = document["methods"]["ssd"]
     for group, is_nominal, count in (("nominal", True, NUM_OBJECTS),
@@ -194,50 +206,70 @@ def test_shape_recon_reports_nominal_and_deformed_apart(sphere_data, oracles, tm
     assert "0.2035 ± 0.05293" in (out / "table.md").read_text()
 
 
-def test_object_gen_splits_and_default_folders(sphere_data, oracles, tmp_path, monkeypatch):
-    path, dataset = sphere_data
-    monkeypatch.chdir(tmp_path)
-    common_argv = ["--preset", "smoke", "--data", str(path), "--quiet"]
-    (no_deformed,) = object_gen.main(["--k", "0", "--target", "2"] + common_argv)
+def test_object_gen_splits_and_default_folders(oracle_results):
+    root, dataset, documents = oracle_results
+    results = root / "results" / "object_gen"
+    no_deformed = documents["no_deformed"]
+    check_schema(no_deformed, results / "no_deformed", NUM_DEFORMATIONS, ("ssd",))
     assert keys_of(no_deformed["methods"]["ssd"]["per_scene"]) == {
         s.key for s in dataset.deformed(2)}
     assert no_deformed["split"] == "no_deformed" and no_deformed["options"] == {"target": 2}
-    assert Path("results/object_gen/no_deformed/metrics.json").is_file()
-    (k_two,) = object_gen.main(["--k", "2", "--target", "2"] + common_argv)
+    assert "5.883" in (results / "no_deformed" / "table.md").read_text()
+    k_two = documents["k2"]
+    check_schema(k_two, results / "k2", NUM_DEFORMATIONS - 2, ("ssd",))
     tested = keys_of(k_two["methods"]["ssd"]["per_scene"])
-    assert len(tested) == NUM_DEFORMATIONS - 2 and tested < {s.key for s in dataset.deformed(2)}
-    assert Path("results/object_gen/k2/metrics.json").is_file()
-    every = object_gen.main(["--k", "1", "--target", "all"] + common_argv)
-    assert [d["options"]["target"] for d in every] == [0, 1, 2]
-    for obj in range(NUM_OBJECTS):
-        assert Path(f"results/object_gen/k1_all/target{obj}/metrics.json").is_file()
-    assert "5.883" in Path("results/object_gen/no_deformed/table.md").read_text()
+    assert tested < {s.key for s in dataset.deformed(2)}
+    assert k_two["num_train_scenes"] == len(dataset) - (NUM_DEFORMATIONS - 2)
+    every = documents["k3_all"]
+    assert [d["options"]["target"] for d in every] == list(range(NUM_OBJECTS))
+    for obj, document in enumerate(every):
+        check_schema(document, results / "k3_all" / f"target{obj}", NUM_DEFORMATIONS - 3,
+                     ("ssd",))
+        assert {o for o, _ in keys_of(document["methods"]["ssd"]["per_scene"])} == {obj}
 
 
-def test_report_puts_paper_and_ours_side_by_side(sphere_data, oracles, tmp_path, monkeypatch):
-    path, _ = sphere_data
-    monkeypatch.chdir(tmp_path)
-    argv = ["--preset", "smoke", "--data", str(path), "--quiet"]
-    highest = force_gen.main(["--split", "highest"] + argv)
-    known = shape_recon.main(argv)
-    efficiency_doc = efficiency.main(argv)
-    assert efficiency_doc["methods"]["ssd"]["params"] == 1234
-    assert efficiency_doc["methods"]["ssd"]["train_seconds"] == 12.5
-    assert efficiency_doc["methods"]["ssd"]["source_metrics"] == str(
-        Path("results/shape_recon/known/metrics.json"))
-    assert len(efficiency_doc["methods"]["ssd"]["render_seconds_all"]) == 3
-    page = report.main([]).read_text()
-    ssd_row = next(line for line in page.splitlines()
-                   if line.startswith("| SSD (ours) | 0.872"))
-    ours = highest["methods"]["ssd"]
-    cells = [cell.strip() for cell in ssd_row.strip("|").split("|")]
+def test_efficiency_reads_the_full_training_run(oracle_results):
+    root, _, documents = oracle_results
+    entry = documents["efficiency"]["methods"]["ssd"]
+    assert entry["params"] == 1234 and entry["train_seconds"] == 12.5 and entry["epochs"] == 7
+    assert entry["source_metrics"] == str(Path("results/shape_recon/known/metrics.json"))
+    assert len(entry["render_seconds_all"]) == common.EXPERIMENT_PRESETS["smoke"].render_repeats
+    assert entry["render_seconds"] == pytest.approx(np.median(entry["render_seconds_all"]))
+    assert (root / "results" / "efficiency" / "table.md").is_file()
+
+
+def table_row(page: str, start: str) -> list[str]:
+    """The cells of the first markdown table row that starts with ``start``."""
+    line = next(line for line in page.splitlines() if line.startswith(start))
+    return [cell.strip() for cell in line.strip("|").split("|")]
+
+
+def test_report_puts_paper_and_ours_side_by_side(oracle_results):
+    root, _, documents = oracle_results
+    page = documents["report"]
+    assert (root / "results" / "REPORT.md").read_text() == page
+    ours = documents["highest_again"]["methods"]["ssd"]
+    cells = table_row(page, "| SSD (ours) | 0.872")  # Table II
     assert cells[5] == "1.993 ± 1.21"
     assert cells[6] == f"{ours['cd_mean']:.4g} ± {ours['cd_std']:.4g}"
-    assert cells[2] == "not run"  # Random (ours): no run
-    nominal = known["methods"]["ssd"]["nominal"]
-    assert f"| SSD (ours) | 0.2035 ± 0.05293 | {nominal['cd_mean']:.4g}" in page
+    assert cells[2] == "not run"  # Random: no run
+    virdo = documents["direction"]["methods"]["virdo"]
+    cells = table_row(page, "| VIRDO | 300.5")
+    assert cells[8] == f"{virdo['cd_mean']:.4g} ± {virdo['cd_std']:.4g} ({virdo['num_failures']} failed)"
+    nominal = documents["known"]["methods"]["ssd"]["nominal"]
+    assert table_row(page, "| SSD (ours) | 0.2035")[2] == (
+        f"{nominal['cd_mean']:.4g} ± {nominal['cd_std']:.4g}")
+    k_two = documents["k2"]["methods"]["ssd"]
+    cells = table_row(page, "| SSD (ours), ours |")  # Table III, target 2
+    assert cells[1] == f"{documents['no_deformed']['methods']['ssd']['cd_mean']:.4g} ± " \
+        f"{documents['no_deformed']['methods']['ssd']['cd_std']:.4g}"
+    assert cells[3] == f"{k_two['cd_mean']:.4g} ± {k_two['cd_std']:.4g}"
+    assert cells[2] == cells[5] == "not run"
+    assert "### Target object 0" in page and "### Target object 1" in page
+    render = f"{documents['efficiency']['methods']['ssd']['render_seconds']:.3g}"
+    assert table_row(page, "| SSD (ours) | 1.0M") == ["SSD (ours)", "1.0M", "1.2k", "0.450",
+                                                      "0.003", "0.2", render]
     assert "| VIRDO | 52.6M | not run |" in page
-    assert "| SSD (ours) | 1.0M | 1.2k | 0.450 | 0.003 |" in page
     assert "force_gen/highest/figures/cd_per_scene.png" in page
 
 
@@ -279,8 +311,8 @@ def smoke_results(tmp_path_factory):
             "force_gen": force_gen.main(["--split", "highest"] + argv),
             "shape_recon": shape_recon.main(argv),
             "object_gen": object_gen.main(["--k", "1"] + argv)[0],
-            "rerun": force_gen.main(["--split", "highest"] + argv),
             "efficiency": efficiency.main(argv),
+            "rerun": force_gen.main(["--split", "highest"] + argv),
         }
         documents["report"] = report.main([]).read_text()
     return root, documents
@@ -295,10 +327,11 @@ def smoke_dataset(root: Path) -> Dataset:
 
 def test_smoke_force_gen(smoke_results):
     root, documents = smoke_results
-    document = documents["force_gen"]
+    document = documents["rerun"]  # the last run written to results/force_gen/highest
     out = root / "results" / "force_gen" / "highest"
     dataset = smoke_dataset(root)
     check_schema(document, out, len(dataset.object_ids), ("ssd",))
+    assert TOP_KEYS <= set(documents["force_gen"])
     assert document["data"] == str(next((root / "cache").glob("*.npz")).resolve())
     entry = document["methods"]["ssd"]
     assert entry["epochs"] > 0 and entry["params"] > 0 and entry["train_seconds"] > 0
