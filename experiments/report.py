@@ -52,6 +52,41 @@ def source_line(cells: dict) -> str:
     return "\nCells from " + ("; ".join(parts) if parts else "no run yet") + ".\n"
 
 
+def comparison(label: str, method: str, paper: tuple[str, str] | str | None,
+               entry: dict | None) -> str | None:
+    """'- SSD, Highest: ours 1.2 vs paper 1.993: at or below the paper', None if a side is missing."""
+    if paper is None or entry is None or entry["cd_mean"] is None:
+        return None
+    published = paper_numbers.value(paper[0] if isinstance(paper, tuple) else paper)
+    ours = entry["cd_mean"]
+    verdict = ("at or below the paper" if ours <= published
+               else f"{ours / published:.2f}x the paper")
+    failed = f" ({entry['num_failures']} failed)" if entry["num_failures"] else ""
+    return (f"- {paper_numbers.METHOD_NAMES[method]}, {label}: ours {ours:.4g}{failed} vs paper "
+            f"{published:g}: {verdict}")
+
+
+def comparisons(table_one, table_two: dict, table_three: dict) -> list[str]:
+    """Every filled cell of Tables I-III set against the paper's mean."""
+    lines = []
+    for method in tables.ROW_ORDER:
+        if table_one is not None:
+            entry = table_one[1]["methods"].get(method)
+            for group in ("nominal", "deformed"):
+                lines.append(comparison(f"Table I {group}", method,
+                                        paper_numbers.TABLE_I[method][group],
+                                        None if entry is None else entry[group]))
+        for split, (_, document) in table_two.items():
+            lines.append(comparison(f"Table II {split}", method,
+                                    paper_numbers.table_ii(method, split),
+                                    document["methods"].get(method)))
+        for k, (_, document) in table_three.items():
+            label = "No deformed" if k == 0 else f"Table III k = {k}"
+            lines.append(comparison(label, method, paper_numbers.object_gen(method, k),
+                                    document["methods"].get(method)))
+    return [line for line in lines if line is not None]
+
+
 def build_report(results_root: Path) -> str:
     """The markdown of REPORT.md for the runs under ``results_root``."""
     results_root = Path(results_root)
@@ -115,7 +150,11 @@ def build_report(results_root: Path) -> str:
                      + ", ".join(f"{m}: `{e['source_metrics'] or 'trained by efficiency'}`"
                                  for m, e in document["methods"].items()) + ".\n")
 
-    lines += ["## Every run\n", runs_table(found)]
+    lines += ["## Ours against the paper (mean CD x 1e3)\n"]
+    lines += comparisons(table_one, table_two, table_three) or ["No filled cell yet."]
+    lines += ["", "## Every run\n", runs_table(found)]
+    data_files = sorted({d["data"] for _, d in found if "data" in d})
+    lines += ["Data: " + ", ".join(f"`{path}`" for path in data_files) + "\n"]
     lines.append("## Figures\n")
     for path, document in shown:
         lines.append(f"### {document['experiment']} / {path.parent}\n")

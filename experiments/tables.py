@@ -19,13 +19,11 @@ def fmt_number(value: float) -> str:
     return f"{value:.4g}"
 
 
-def fmt_paper(cell: tuple[float, float] | float | None, missing: str = "—") -> str:
-    """A paper cell: 'mean ± std', 'mean', or ``missing``."""
+def fmt_paper(cell: tuple[str, str] | str | None, missing: str = "—") -> str:
+    """A paper cell as printed there: 'mean ± std', 'mean', or ``missing``."""
     if cell is None:
         return missing
-    if isinstance(cell, tuple):
-        return f"{fmt_number(cell[0])} ± {fmt_number(cell[1])}"
-    return fmt_number(cell)
+    return f"{cell[0]} ± {cell[1]}" if isinstance(cell, tuple) else cell
 
 
 def fmt_ours(entry: dict | None) -> str:
@@ -111,9 +109,8 @@ def table_iv(entries: dict[str, dict]) -> str:
             f"{entry['train_seconds'] / 3600:.3f}",
             f"{entry['render_seconds']:.3g}",
         ]
-        rows.append([paper_numbers.METHOD_NAMES[method], fmt_params(paper["params"]), ours[0],
-                     f"{paper['train_hours']:.3f}", ours[1], f"{paper['render_seconds']:.1f}",
-                     ours[2]])
+        rows.append([paper_numbers.METHOD_NAMES[method], paper["params"], ours[0],
+                     paper["train_hours"], ours[1], paper["render_seconds"], ours[2]])
     return markdown_table(header, rows)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -162,7 +163,7 @@ def test_force_gen_highest_with_oracle(oracle_results):
     assert document["options"] == {"num_withheld": 1}
     assert len(document["figures"]) == 1 + common.EXPERIMENT_PRESETS["smoke"].figure_scenes
     table = (out / "table.md").read_text()
-    assert "1.993 ± 1.21" in table and "375.8 ± 82.1" in table
+    assert "1.993 ± 1.21" in table and "375.8 ± 82.10" in table
     assert f"{entry['cd_mean']:.4g} ± {entry['cd_std']:.4g}" in table
 
 
@@ -249,7 +250,7 @@ def test_report_puts_paper_and_ours_side_by_side(oracle_results):
     page = documents["report"]
     assert (root / "results" / "REPORT.md").read_text() == page
     ours = documents["highest_again"]["methods"]["ssd"]
-    cells = table_row(page, "| SSD (ours) | 0.872")  # Table II
+    cells = table_row(page, "| SSD | 0.872")  # Table II
     assert cells[5] == "1.993 ± 1.21"
     assert cells[6] == f"{ours['cd_mean']:.4g} ± {ours['cd_std']:.4g}"
     assert cells[2] == "not run"  # Random: no run
@@ -257,34 +258,42 @@ def test_report_puts_paper_and_ours_side_by_side(oracle_results):
     cells = table_row(page, "| VIRDO | 300.5")
     assert cells[8] == f"{virdo['cd_mean']:.4g} ± {virdo['cd_std']:.4g} ({virdo['num_failures']} failed)"
     nominal = documents["known"]["methods"]["ssd"]["nominal"]
-    assert table_row(page, "| SSD (ours) | 0.2035")[2] == (
+    assert table_row(page, "| SSD | 0.2035")[2] == (
         f"{nominal['cd_mean']:.4g} ± {nominal['cd_std']:.4g}")
     k_two = documents["k2"]["methods"]["ssd"]
-    cells = table_row(page, "| SSD (ours), ours |")  # Table III, target 2
+    cells = table_row(page, "| SSD, ours |")  # Table III, target 2
     assert cells[1] == f"{documents['no_deformed']['methods']['ssd']['cd_mean']:.4g} ± " \
         f"{documents['no_deformed']['methods']['ssd']['cd_std']:.4g}"
     assert cells[3] == f"{k_two['cd_mean']:.4g} ± {k_two['cd_std']:.4g}"
     assert cells[2] == cells[5] == "not run"
     assert "### Target object 0" in page and "### Target object 1" in page
     render = f"{documents['efficiency']['methods']['ssd']['render_seconds']:.3g}"
-    assert table_row(page, "| SSD (ours) | 1.0M") == ["SSD (ours)", "1.0M", "1.2k", "0.450",
+    assert table_row(page, "| SSD | 1.0M") == ["SSD", "1.0M", "1.2k", "0.450",
                                                       "0.003", "0.2", render]
     assert "| VIRDO | 52.6M | not run |" in page
     assert "force_gen/highest/figures/cd_per_scene.png" in page
+    ratio = ours["cd_mean"] / 1.993  # the oracle's CD (>= 10) is above the paper's 1.993
+    assert (f"- SSD, Table II highest: ours {ours['cd_mean']:.4g} vs paper 1.993: "
+            f"{ratio:.2f}x the paper") in page
 
 
 def test_paper_numbers_match_the_paper_text():
     tex = Path(__file__).resolve().parents[2] / "shared" / "paper" / "shape-space-deformer.tex"
     if not tex.is_file():
         pytest.skip("the paper's source is not beside the checkout")
-    text = tex.read_text()
-    numbers = [paper_numbers.TABLE_I["virdo"]["nominal"], paper_numbers.TABLE_I["ssd"]["deformed"]]
-    numbers += [paper_numbers.TABLE_II[m][s] for m in ("virdo", "ssd")
-                for s in paper_numbers.TABLE_II_SPLITS]
-    for mean, std in numbers:
-        assert f"{mean:g}" in text and f"{std:g}" in text
-    for value in list(paper_numbers.TABLE_III["ssd"].values()) + [paper_numbers.NO_DEFORMED["ssd"]]:
-        assert f"{value:g}" in text
+    plain = re.sub(r"\\mathbf\{([^}]*)\}", r"\1", tex.read_text())
+    plain = re.sub(r"\s+", " ", plain.replace("$", ""))
+    cells = [paper_numbers.TABLE_I[m][g] for m in ("virdo", "ssd") for g in ("nominal", "deformed")]
+    cells += [paper_numbers.TABLE_II[m][s] for m in ("virdo", "ssd")
+              for s in paper_numbers.TABLE_II_SPLITS]
+    for mean, std in cells:
+        assert f"{mean} \\pm {std}" in plain
+    table_three = " & ".join(paper_numbers.TABLE_III["ssd"][k] for k in paper_numbers.TABLE_III_KS)
+    assert f"CD & {table_three}" in plain
+    assert f"average CD from 24 applied forces of {paper_numbers.NO_DEFORMED['ssd']}" in plain
+    for method, name in (("virdo", "VIRDO"), ("ssd", "Ours")):
+        row = paper_numbers.TABLE_IV[method]
+        assert f"{name} & {row['params']} & {row['train_hours']} & {row['render_seconds']}" in plain
 
 
 # ---------------------------------------------------------------- end to end: real SSD, smoke
