@@ -1,4 +1,4 @@
-"""The simulated dataset (tiny preset): counts, ids, split, exact distances, bounds, determinism, cache, CLI."""
+"""The tiny simulated dataset: counts, ids, split, exact sdf, bounds, determinism, cache, CLI."""
 
 import numpy as np
 import pytest

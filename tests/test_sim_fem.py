@@ -1,4 +1,4 @@
-"""Physics checks of the P2 elasticity solver against beam theory, equilibrium, linearity and symmetry."""
+"""Physics checks of the P2 elasticity solver: beam theory, equilibrium, linearity, symmetry."""
 
 import numpy as np
 import pytest

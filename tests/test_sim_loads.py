@@ -1,4 +1,4 @@
-"""Load cases of the paper preset, generated without solving: ids, the 12/12 split, magnitudes, centres."""
+"""Load cases of the paper preset, made without solving: ids, 12/12 split, magnitudes, centres."""
 
 import numpy as np
 import pytest

@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         magnitudes = [case.magnitude for case in sim.load_cases]
         percent = 100.0 * sim.max_displacement / sim.utensil.length
         print(
-            f"  object {sim.object_id} {sim.utensil.name:16s} length {1e3 * sim.utensil.length:5.1f} mm"
+            f"  object {sim.object_id} {sim.utensil.name:16s}"
+            f" length {1e3 * sim.utensil.length:5.1f} mm"
             f"  E {sim.youngs_modulus / 1e9:5.2f} GPa"
             f"  |F| {min(magnitudes):.2f}-{max(magnitudes):.2f} N"
             f"  max displacement {1e3 * sim.max_displacement.min():.1f}-"

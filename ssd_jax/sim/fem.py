@@ -138,7 +138,7 @@ class ElasticBody:
         return float(asm(Functional(lambda w: 1.0 + 0.0 * w.x[0]), facet_basis))
 
     def traction_load(self, facets: np.ndarray, force: np.ndarray) -> np.ndarray:
-        """(N,) load vector of a uniform traction over ``facets`` whose resultant is ``force`` (3,), N."""
+        """(N,) load vector of a uniform traction on ``facets`` with resultant ``force`` (3,), N."""
         facets = np.asarray(facets, dtype=np.int64)
         if facets.size == 0:
             raise ValueError("traction_load: empty facet set")

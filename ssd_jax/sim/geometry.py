@@ -187,7 +187,7 @@ def _signed_volumes(vertices: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def utensil_mesh(utensil: Utensil, n_half_width: int, n_length: int, n_thick: int) -> TetMesh:
-    """The utensil's solid as tetrahedra: 2 n_half_width x n_length x n_thick hexahedra split by six."""
+    """The utensil's solid: 2 n_half_width x n_length x n_thick hexahedra, six tets each."""
     s = np.linspace(-1.0, 1.0, 2 * n_half_width + 1)
     t = np.linspace(0.0, 1.0, n_length + 1)
     fraction = np.linspace(-0.5, 0.5, n_thick + 1)
@@ -221,7 +221,7 @@ def box_mesh(size: tuple[float, float, float], cells: tuple[int, int, int]) -> T
 def _ellipse_outline(
     neck: tuple[tuple[float, float], ...], centre_z: float, half_width: float, half_length: float
 ) -> tuple[tuple[float, float], ...]:
-    """Outline points: the neck's polyline, then the larger of it and a bowl ellipse up to its centre."""
+    """Outline points: the neck's polyline, then max(neck, bowl ellipse) up to its centre."""
     neck_z, neck_w = np.asarray(neck, dtype=np.float64).T
     z = np.concatenate(
         [neck_z[neck_z < centre_z - half_length], np.linspace(centre_z - half_length, centre_z, 13)]

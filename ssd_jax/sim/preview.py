@@ -48,7 +48,8 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
         top.plot(z, x, "o", ms=4, color="tab:orange" if case.pushes_bottom_face else "tab:blue")
     top.set(
         title=f"object {simulation.object_id} {simulation.utensil.name}: nominal seen along y; "
-        f"contact centres (orange u_y > 0, blue u_y < 0); E = {simulation.youngs_modulus / 1e9:.2f} GPa",
+        "contact centres (orange u_y > 0, blue u_y < 0); "
+        f"E = {simulation.youngs_modulus / 1e9:.2f} GPa",
         ylabel="x",
         ylim=(-0.35, 0.35),
     )
@@ -71,7 +72,8 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
         )
         percent = 100.0 * simulation.max_displacement[index] / simulation.utensil.length
         axis.set(
-            title=f"side view, deformation {case.deform_id}: F = {np.round(case.force, 2).tolist()} N "
+            title=f"side view, deformation {case.deform_id}: "
+            f"F = {np.round(case.force, 2).tolist()} N "
             f"(|F| = {case.magnitude:.2f} N), max displacement "
             f"{1e3 * simulation.max_displacement[index]:.1f} mm ({percent:.1f} % of length)",
             ylabel="y",

@@ -84,7 +84,7 @@ def sample_surface(
 def signed_distance(
     points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact signed distance (n,), closest face (n,) and closest point (n, 3) of ``points`` (n, 3)."""
+    """Exact signed distance (n,), closest face (n,) and closest point (n, 3) of points (n, 3)."""
     distance, face, closest, _ = igl.signed_distance(
         np.ascontiguousarray(points, dtype=np.float64),
         np.ascontiguousarray(vertices, dtype=np.float64),
