@@ -76,6 +76,7 @@ def loss(params, config: SSDConfig, scenes: dict, template: jax.Array, key: jax.
       ``loss/w``, ``loss/shape``, ``loss/reg`` (unweighted terms).
     """
     batch = scenes["object_id"].shape[0]
+    template = jnp.asarray(template)
     terms = jax.vmap(scene_terms, in_axes=(None, None, 0, None, 0))(
         params, config, scenes, template, jax.random.split(key, batch)
     )

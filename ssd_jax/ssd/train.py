@@ -157,6 +157,12 @@ def _batch_loss(config: SSDConfig, params, batch: dict, key: jax.Array):
     return ssd_loss.loss(params, config, scenes, batch["template"], key)
 
 
+@functools.lru_cache(maxsize=4)
+def _step_fn(config: SSDConfig):
+    """The jitted train step of a config, built once per process so repeated runs reuse its compilation."""
+    return training.make_train_step(functools.partial(_batch_loss, config), make_optimizer(config))
+
+
 def schedule(num_scenes: int, config: SSDConfig) -> tuple[int, int]:
     """(steps per epoch, total steps): every epoch visits every scene at least once."""
     steps_per_epoch = max(1, math.ceil(num_scenes / config.batch_size))
@@ -209,21 +215,20 @@ def train_ssd(
     data = scene_arrays(dataset, patches, config)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
     steps_per_epoch, num_steps = schedule(len(dataset), config)
-    step_fn = training.make_train_step(
-        functools.partial(_batch_loss, config), make_optimizer(config)
-    )
+    step_fn = _step_fn(config)
 
     def batches(step: int) -> dict:
         index = batch_indices(step, len(dataset), config)
         return {"scenes": data, "template": template_vertices, "index": index}
 
     record = _run_record(config, dataset)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    np.savez(run_dir / TRIVIAL_CONTACTS_FILE, **{str(k): v for k, v in patches.items()})
     result = training.run_training(
         state, step_fn, batches, num_steps, run_dir, record,
         steps_per_epoch=steps_per_epoch, checkpoint_every=config.checkpoint_every,
         log_every=config.log_every, resume=not fresh, progress=progress, description="SSD",
     )
-    np.savez(run_dir / TRIVIAL_CONTACTS_FILE, **{str(k): v for k, v in patches.items()})
     return Run(
         params=result.state.params, config=config, num_objects=num_objects,
         trivial_contacts=patches, train_seconds=result.train_seconds, steps=result.steps,
