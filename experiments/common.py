@@ -28,6 +28,7 @@ import importlib
 import json
 import math
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -257,7 +258,8 @@ def run_method(name: str, split, settings: Settings, out_dir: Path,
     started = time.perf_counter()
     per_scene, failures, meshes = [], [], {}
     mesh_dir = out_dir / "meshes" / name
-    mesh_dir.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(mesh_dir, ignore_errors=True)  # no stale meshes of an earlier run
+    mesh_dir.mkdir(parents=True)
     for scene, output in tqdm(list(zip(test_scenes, outputs)), desc=f"evaluate {name}",
                               unit="scene", disable=not settings.progress):
         key = {"object_id": scene.object_id, "deform_id": scene.deform_id}
@@ -294,6 +296,29 @@ def run_method(name: str, split, settings: Settings, out_dir: Path,
     return MethodRun(metrics, meshes)
 
 
+def kept_methods(out_dir: Path, identity: dict, rerun: Sequence[str]) -> dict:
+    """Entries of methods not rerun now, from an earlier metrics.json of the same run.
+
+    ``--method virdo`` after ``--method ssd`` in one folder keeps SSD's entry,
+    provided experiment, split, options, preset, seed and data are the same.
+    """
+    path = out_dir / "metrics.json"
+    if not path.is_file():
+        return {}
+    previous = json.loads(path.read_text())
+    if any(previous.get(key) != value for key, value in identity.items()):
+        return {}
+    return {name: entry for name, entry in previous["methods"].items() if name not in rerun}
+
+
+def load_meshes(out_dir: Path, entry: dict) -> dict:
+    """The meshes a kept entry exported, by scene key."""
+    import trimesh
+
+    return {(e["object_id"], e["deform_id"]): trimesh.load(out_dir / e["mesh"], force="mesh")
+            for e in entry["per_scene"]}
+
+
 def run_split(experiment: str, split_name: str, split, settings: Settings, out_dir: Path,
               options: dict, render_table: Callable[[dict], str],
               groups: Iterable[str] = ()) -> dict:
@@ -316,20 +341,23 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     started_at, started = now_iso(), time.perf_counter()
+    identity = {"experiment": experiment, "split": split_name, "options": options,
+                "preset": settings.preset.name, "seed": settings.seed,
+                "data": str(Path(settings.data_path).resolve())}
+    kept = kept_methods(out_dir, identity, settings.methods)
     runs = {name: run_method(name, split, settings, out_dir, groups) for name in settings.methods}
+    metrics = {name: kept[name] if name in kept else runs[name].metrics
+               for name in METHODS if name in kept or name in runs}
+    meshes = {name: runs[name].meshes if name in runs else load_meshes(out_dir, metrics[name])
+              for name in metrics}
     scenes = list(split.test.scenes)
-    figure_paths = figures.write_run_figures(
-        out_dir / "figures", scenes, {name: run.meshes for name, run in runs.items()},
-        {name: run.metrics for name, run in runs.items()}, settings.preset.figure_scenes)
+    shutil.rmtree(out_dir / "figures", ignore_errors=True)  # no stale figures of an earlier run
+    figure_paths = figures.write_run_figures(out_dir / "figures", scenes, meshes, metrics,
+                                             settings.preset.figure_scenes)
     document = {
-        "experiment": experiment,
-        "split": split_name,
+        **identity,
         "units": UNITS,
-        "options": options,
-        "methods": {name: run.metrics for name, run in runs.items()},
-        "preset": settings.preset.name,
-        "seed": settings.seed,
-        "data": str(Path(settings.data_path).resolve()),
+        "methods": metrics,
         "eval": {"num_points": settings.preset.eval_points, "seed": EVAL_SEED,
                  "std": "population (ddof=0) over successful test scenes"},
         "num_train_scenes": len(split.train.scenes),

@@ -122,8 +122,8 @@ def cpu() -> VirdoConfig:
     return dataclasses.replace(
         paper(),
         preset="cpu",
-        pretrain_epochs=500,
-        main_epochs=5,
+        pretrain_epochs=300,
+        main_epochs=2,
         points_per_step=2048,
         pretrain_stop_chamfer=None,
         mesh_resolution=128,
