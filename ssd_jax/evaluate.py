@@ -7,6 +7,8 @@
     evaluate_run(model, reconstruct, scenes)
                                  metrics of one trained method on scenes, as
                                  DESIGN.md's metrics.json entry of a method
+    nominal_shape_x1e3(dataset)  per deformed scene, the metric of answering with
+                                 the object's nominal shape: how hard the data is
 
 Shared by every method (SSD, VIRDO) and the experiments harness. Coordinates
 are the data's normalised frame; ``chamfer_distance`` is the project's
@@ -22,7 +24,7 @@ import numpy as np
 import trimesh
 
 from ssd_jax.chamfer import chamfer_distance
-from ssd_jax.data import Scene
+from ssd_jax.data import Dataset, Scene
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 
 EVAL_SURFACE_POINTS = 10_000  # points sampled on each reconstructed mesh
@@ -105,3 +107,27 @@ def evaluate_run(
         "eval_points": num_points,
         "eval_seed": seed,
     }
+
+
+def nominal_shape_x1e3(
+    dataset: Dataset, num_points: int = EVAL_SURFACE_POINTS, seed: int = EVAL_SEED
+) -> dict[tuple[int, int], float]:
+    """Chamfer x 1e3 between each object's nominal surface and each of its deformed surfaces.
+
+    The score a method would get by ignoring the force and answering with the
+    nominal shape, on the metric's terms: ``num_points`` points drawn (with
+    ``seed``) from the nominal ``surface`` cloud against the deformed scene's
+    whole ``surface``. Keyed by (object_id, deform_id); objects without a
+    nominal scene are skipped.
+    """
+    rng = np.random.default_rng(seed)
+    scores = {}
+    for object_id in dataset.object_ids:
+        if not any(s.object_id == object_id and s.is_nominal for s in dataset):
+            continue
+        nominal = dataset.nominal(object_id).surface
+        drawn = nominal[rng.choice(len(nominal), min(num_points, len(nominal)), replace=False)]
+        for scene in dataset.deformed(object_id):
+            distance = chamfer_distance(jnp.asarray(drawn), jnp.asarray(scene.surface))
+            scores[(object_id, scene.deform_id)] = 1e3 * float(distance)
+    return scores

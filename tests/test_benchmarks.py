@@ -3,7 +3,9 @@
 import json
 import math
 
-from benchmarks import render_latency
+import pytest
+
+from benchmarks import render_latency, train_throughput
 from benchmarks.common import time_call
 
 
@@ -52,3 +54,39 @@ def test_render_latency_quick_writes_valid_json(tmp_path):
     assert ssd["vertices"] > 0 and isinstance(ssd["vertices"], int)
     assert _positive(virdo["single_ms"]) and virdo["resolution"] == 24
     assert virdo["single_ms"] >= virdo["grid_eval_ms"]
+
+
+def test_train_step_flops_count_three_forward_passes_of_the_batch():
+    from ssd_jax.ssd import config as ssd_config
+
+    params = {
+        "force": {
+            "stn_points": [{"kernel": _zeros(3, 4)}],
+            "stn_head": [{"kernel": _zeros(4, 9)}],
+            "pointnet": [{"kernel": _zeros(3, 5)}],
+            "contact_code": {"kernel": _zeros(5, 4)},
+            "force_code": {"kernel": _zeros(7, 12)},
+        },
+        "hyper": [{"kernel": _zeros(18, 8)}],
+        "od": {"hidden": [{"kernel": _zeros(3, 6)}], "output": {"kernel": _zeros(6, 3)}},
+    }
+    config = ssd_config.preset("smoke", batch_size=2, query_points=10, template_points=5,
+                               surface_points=7)
+    contacts = 4
+    # one scene's forward: the render's count on 15 OD points + 3 multiply-adds per Chamfer pair
+    forward = 2 * (27 * contacts + 36 + 9 * contacts + 20 + 84 + 144 + 36 * 15) + 2 * 3 * 5 * 7
+    assert train_throughput.ssd_step_flops(params, config, contacts) == 3 * 2 * forward
+
+
+def test_train_throughput_quick_writes_valid_json(tmp_path):
+    path = tmp_path / "train.json"
+    train_throughput.main(["--quick", "--json", str(path)])
+    result = json.loads(path.read_text())
+    assert _positive(result["machine"]["matmul_gflops"])
+    ssd, virdo = result["ssd"], result["virdo"]
+    for key in ("scenes_per_s", "query_points_per_s", "fraction_of_matmul", "paper_preset_minutes"):
+        assert _positive(ssd[key]), key
+    assert ssd["scenes_per_s"] == pytest.approx(ssd["batch_size"] / (ssd["step_ms"] * 1e-3))
+    assert ssd["breakdown_ms"]["forward (loss)"] > 0
+    for key in ("scenes_per_s", "pretrain_step_ms", "main_step_ms", "paper_preset_minutes"):
+        assert _positive(virdo[key]), key

@@ -53,3 +53,16 @@ def test_evaluate_run_reports_groups_and_failures():
     assert [e["deform_id"] for e in metrics["per_scene"]] == [None, 3]
     assert metrics["cd_mean"] == pytest.approx(np.mean([e["cd"] for e in metrics["per_scene"]]))
     assert metrics["params"] == 7 and metrics["eval_points"] == 2000
+
+
+def test_nominal_shape_score_of_a_grown_sphere_is_the_squared_gap():
+    from ssd_jax.data import Dataset
+
+    count, gap = 4000, 0.1
+    nominal = sphere_scene(1.0, count)
+    grown = make_sphere_scene(0, 0, np.array([0.0, 1e-9, 0.0]), np.random.default_rng(3))
+    grown = grown.replace(surface=(1.0 + gap) * sphere_points(np.random.default_rng(4), count))
+    scores = evaluate.nominal_shape_x1e3(Dataset((nominal, grown), ("sphere",)), num_points=count)
+    assert list(scores) == [(0, 0)]
+    slack = (4 * np.pi * (1.0 + gap) ** 2 + 4 * np.pi) / (2 * np.pi * count)  # as above
+    assert scores[(0, 0)] == pytest.approx(1e3 * (gap**2 + slack), rel=0.03)

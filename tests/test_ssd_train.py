@@ -23,8 +23,8 @@ def test_one_training_step_lowers_the_loss(small_dataset):
     data = ssd_train.scene_arrays(small_dataset, patches, config)
     template = render.cylinder_template(config.template_vertices).vertices
     batch = {"scenes": data, "template": template, "index": np.arange(config.batch_size, dtype=np.int32)}
-    loss_fn = functools.partial(ssd_train._batch_loss, config)
-    state = ssd_train._fresh_state(config, small_dataset.num_objects)
+    loss_fn = functools.partial(ssd_train.batch_loss, config)
+    state = ssd_train.fresh_state(config, small_dataset.num_objects)
     key = jax.random.fold_in(state.rng, 0)
     before, _ = loss_fn(state.params, batch, key)
     optimizer = ssd_train.make_optimizer(config)

@@ -3,8 +3,10 @@
     python -m ssd_jax.sim --out PATH [--preset paper|small|tiny] [--seed N]
                           [--preview DIR] [--format npz|virdo]
 
-Prints, per object, its Young's modulus and the range of its forces and
-deflections, then the wall time and peak memory of the run.
+Prints, per object, its Young's modulus, the range of its forces and
+deflections and the Chamfer x 1e3 between its nominal shape and its
+deformations (min / median / max: what answering with the nominal shape would
+score, so how hard the data is), then the wall time and peak memory of the run.
 """
 
 from __future__ import annotations
@@ -15,7 +17,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ssd_jax.data import save
+from ssd_jax.evaluate import nominal_shape_x1e3
 from ssd_jax.sim.dataset import PRESETS, simulate
 
 SUFFIXES = {"npz": (".npz",), "virdo": (".pickle", ".pkl")}
@@ -49,7 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     dataset, simulations = simulate(arguments.preset, arguments.seed, progress=True)
     save(dataset, arguments.out)
     print(f"wrote {len(dataset)} scenes of {len(simulations)} objects to {arguments.out}")
+    nominal_scores = nominal_shape_x1e3(dataset)
     for sim in simulations:
+        scores = [v for (object_id, _), v in nominal_scores.items() if object_id == sim.object_id]
         magnitudes = [case.magnitude for case in sim.load_cases]
         percent = 100.0 * sim.max_displacement / sim.utensil.length
         print(
@@ -60,7 +67,11 @@ def main(argv: list[str] | None = None) -> int:
             f"  max displacement {1e3 * sim.max_displacement.min():.1f}-"
             f"{1e3 * sim.max_displacement.max():.1f} mm ({percent.min():.1f}-{percent.max():.1f} %)"
             f"  scale {sim.scale:.4f} m"
+            f"  nominal-vs-deformed CD x1e3 {min(scores):.3f} / {np.median(scores):.3f} / {max(scores):.3f}"
         )
+    every = list(nominal_scores.values())
+    print(f"nominal-vs-deformed Chamfer x 1e3 over all {len(every)} deformations: min {min(every):.3f}, "
+          f"median {np.median(every):.3f}, max {max(every):.3f}")
     if arguments.preview is not None:
         from ssd_jax.sim.preview import write_previews
 

@@ -152,15 +152,17 @@ def make_optimizer(config: SSDConfig) -> optax.GradientTransformation:
     )
 
 
-def _batch_loss(config: SSDConfig, params, batch: dict, key: jax.Array):
+def batch_loss(config: SSDConfig, params, batch: dict, key: jax.Array):
+    """(loss, stats) of one step's batch: ``batch`` = {"scenes": scene_arrays(...),
+    "template": (V, 3) template vertices, "index": (batch_size,) int32 scene indices}."""
     scenes = jax.tree_util.tree_map(lambda a: a[batch["index"]], batch["scenes"])
     return ssd_loss.loss(params, config, scenes, batch["template"], key)
 
 
 @functools.lru_cache(maxsize=4)
-def _step_fn(config: SSDConfig):
+def train_step(config: SSDConfig):
     """The jitted train step of a config, built once per process so repeated runs reuse its compilation."""
-    return training.make_train_step(functools.partial(_batch_loss, config), make_optimizer(config))
+    return training.make_train_step(functools.partial(batch_loss, config), make_optimizer(config))
 
 
 def schedule(num_scenes: int, config: SSDConfig) -> tuple[int, int]:
@@ -188,7 +190,8 @@ def _run_record(config: SSDConfig, dataset: Dataset) -> dict:
     }
 
 
-def _fresh_state(config: SSDConfig, num_objects: int) -> training.TrainState:
+def fresh_state(config: SSDConfig, num_objects: int) -> training.TrainState:
+    """The train state at step 0: parameters from ``config.seed``, Adam initialised."""
     params = model.init(jax.random.PRNGKey(config.seed), config, num_objects)
     return training.create_state(params, make_optimizer(config), config.seed + 1)
 
@@ -205,7 +208,7 @@ def train_ssd(
     run_dir = Path(run_dir)
     num_objects = dataset.num_objects
     patches = trivial_contacts(dataset, config)
-    state = _fresh_state(config, num_objects)
+    state = fresh_state(config, num_objects)
     counts = model.count_params(state.params)
     if progress:
         print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
@@ -215,7 +218,7 @@ def train_ssd(
     data = scene_arrays(dataset, patches, config)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
     steps_per_epoch, num_steps = schedule(len(dataset), config)
-    step_fn = _step_fn(config)
+    step_fn = train_step(config)
 
     def batches(step: int) -> dict:
         index = batch_indices(step, len(dataset), config)
@@ -244,7 +247,7 @@ def load_run(run_dir: str | Path) -> Run:
         raise ValueError(f"{run_dir}: not an SSD run (its config.json has no 'ssd' section)")
     config = from_dict(record["ssd"])
     num_objects = int(record["num_objects"])
-    restored = training.restore_latest(run_dir, _fresh_state(config, num_objects))
+    restored = training.restore_latest(run_dir, fresh_state(config, num_objects))
     if restored is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint yet")
     state, train_seconds = restored

@@ -85,18 +85,39 @@ def validation_chamfer(
     return values
 
 
-def _pretrain(networks, params, nominal_scenes, run_dir: Path, seed, fresh, progress):
-    """Stage 1; returns (trained {'object_codes', 'object_net'}, train seconds, epochs done)."""
+def pretrain_step(networks: VirdoNetworks):
+    """(jitted step, optimiser) of stage 1; the step's batch is {"data": pack(nominal
+    scenes), "index": int32 scene row} and its trainable pytree the PRETRAIN_PARTS."""
     config = networks.config
-    packed = pack(nominal_scenes)
-    per_epoch = packed.num_scenes
     optimizer = optax.adam(config.pretrain_lr)
 
     def loss_fn(trainable, batch, rng):
         scene = scene_batch(batch["data"], None, batch["index"], rng, config.points_per_step)
         return pretrain_loss(trainable, {}, scene, networks)
 
-    step_fn = training.make_train_step(loss_fn, optimizer)
+    return training.make_train_step(loss_fn, optimizer), optimizer
+
+
+def main_step(networks: VirdoNetworks):
+    """(jitted step, optimiser) of stage 2; the step's batch is {"data": pack(deformed
+    scenes, nominal rows), "nominal": pack(nominal scenes), "frozen": the trained
+    PRETRAIN_PARTS, "index": int32 scene row} and its trainable pytree the MAIN_PARTS."""
+    config = networks.config
+    optimizer = optax.adam(config.main_lr)
+
+    def loss_fn(trainable, batch, rng):
+        scene = scene_batch(batch["data"], batch["nominal"], batch["index"], rng, config.points_per_step)
+        return main_loss(trainable, batch["frozen"], scene, networks)
+
+    return training.make_train_step(loss_fn, optimizer), optimizer
+
+
+def _pretrain(networks, params, nominal_scenes, run_dir: Path, seed, fresh, progress):
+    """Stage 1; returns (trained {'object_codes', 'object_net'}, train seconds, epochs done)."""
+    config = networks.config
+    packed = pack(nominal_scenes)
+    per_epoch = packed.num_scenes
+    step_fn, optimizer = pretrain_step(networks)
     state = training.create_state({k: params[k] for k in PRETRAIN_PARTS}, optimizer, seed)
     run_config = _run_config(config, "pretrain", seed, nominal_scenes)
     stop_path = run_dir / EARLY_STOP_FILE
@@ -141,13 +162,7 @@ def _main_train(networks, params, nominal_scenes, deformed_scenes, run_dir, seed
     packed = pack(deformed_scenes, [row_of_object[s.object_id] for s in deformed_scenes])
     per_epoch = packed.num_scenes
     frozen = {k: params[k] for k in PRETRAIN_PARTS}
-    optimizer = optax.adam(config.main_lr)
-
-    def loss_fn(trainable, batch, rng):
-        scene = scene_batch(batch["data"], batch["nominal"], batch["index"], rng, config.points_per_step)
-        return main_loss(trainable, batch["frozen"], scene, networks)
-
-    step_fn = training.make_train_step(loss_fn, optimizer)
+    step_fn, optimizer = main_step(networks)
     state = training.create_state({k: params[k] for k in MAIN_PARTS}, optimizer, seed + 1)
     result = training.run_training(
         state, step_fn,

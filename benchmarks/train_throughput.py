@@ -1,0 +1,273 @@
+"""Training throughput: one SSD train step and VIRDO's two train steps, against this machine's matmul.
+
+    python -m benchmarks.train_throughput [--json PATH] [--data PATH] [--quick]
+
+Each step is the jitted, state-donating step the trainers run
+(``ssd_jax.ssd.train.train_step``, ``ssd_jax.virdo.train.pretrain_step`` and
+``main_step``) on real scenes: the simulator's ``paper`` dataset by default
+(cached; generated on first use), or ``--data``. The median of ``--repeats``
+steps after warm-up, each waited on with ``block_until_ready``.
+
+SSD, at the default (``cpu``) preset, whose step is the ``paper`` preset's
+step (the presets differ only in epochs): scenes and query points per second;
+achieved GFLOP/s, counting 3x the forward multiply-adds (forward + the
+backward's two products per layer) of the force encoder on the contact set,
+the hyper-network once, OD on the query and template points, and the
+Chamfer term's distance matrix; the same step split into forward only,
+forward + backward, and the whole step with Adam, to show where the time goes;
+and the wall time of a full ``paper``-preset run on the ``known`` split
+(500 epochs over every scene).
+
+VIRDO, one scene per step as its public code: stage 1 (object SDF
+hyper-network) and stage 2 (force encoder and deformation hyper-network) at
+the default preset (2,048 query points per step) and at the ``paper`` preset
+(every query point of the scene), and the ``paper`` schedule's wall time
+(10,000 pretraining epochs over the nominal scenes + 4,000 main epochs over the
+deformed ones; an upper bound, since VIRDO's pretraining may stop early).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.common import machine_info, markdown_table, write_json
+from benchmarks.render_latency import ssd_render_flops
+from ssd_jax import render, training
+from ssd_jax.data import Dataset, load
+from ssd_jax.ssd import config as ssd_config
+from ssd_jax.ssd import train as ssd_train
+from ssd_jax.virdo import config as virdo_config
+from ssd_jax.virdo import data as virdo_data
+from ssd_jax.virdo import train as virdo_train
+from ssd_jax.virdo.model import VirdoNetworks
+
+
+def time_steps(step_fn, state, batch_of_step, repeats: int, warmup: int = 2) -> dict:
+    """Median wall time (ms) of ``state, _ = step_fn(state, batch_of_step(k))``, state threaded through.
+
+    The state is donated by the step, so each call takes the previous call's
+    output; every call is waited on before the clock stops.
+    """
+    samples = []
+    for k in range(warmup + repeats):
+        batch = batch_of_step(k)
+        start = time.perf_counter()
+        state, stats = step_fn(state, batch)
+        jax.block_until_ready((state, stats))
+        if k >= warmup:
+            samples.append((time.perf_counter() - start) * 1e3)
+    return {"median_ms": statistics.median(samples), "min_ms": min(samples), "repeats": repeats}
+
+
+def time_pure(fn, repeats: int, warmup: int = 2) -> float:
+    """Median wall time (ms) of a pure jitted ``fn()``."""
+    samples = []
+    for k in range(warmup + repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        if k >= warmup:
+            samples.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(samples)
+
+
+def ssd_step_flops(params: dict, config: ssd_config.SSDConfig, num_contacts: int) -> int:
+    """Flops of one SSD train step: 3x the forward of every scene of the batch.
+
+    Forward per scene: the render's count (``ssd_render_flops``) with OD applied
+    to ``query_points + template_points`` points, plus the Chamfer distance
+    matrix (3 multiply-adds per template-surface pair).
+    """
+    od_points = config.query_points + config.template_points
+    forward = ssd_render_flops(params, od_points, num_contacts)
+    forward += 2 * 3 * config.template_points * config.surface_points
+    return 3 * config.batch_size * forward
+
+
+def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: float,
+              paper_epochs: int) -> dict:
+    """SSD step throughput, achieved GFLOP/s, time breakdown and the paper-preset wall time."""
+    config = ssd_config.preset(preset)
+    patches = ssd_train.trivial_contacts(dataset, config)
+    scenes = ssd_train.scene_arrays(dataset, patches, config)
+    template = render.cylinder_template(
+        config.template_vertices, config.template_radius, config.template_height
+    )
+    template_vertices = jnp.asarray(template.vertices, jnp.float32)
+    num_scenes = len(dataset)
+
+    def batch_of_step(step: int) -> dict:
+        index = ssd_train.batch_indices(step, num_scenes, config)
+        return {"scenes": scenes, "template": template_vertices, "index": index}
+
+    state = ssd_train.fresh_state(config, dataset.num_objects)
+    params = state.params
+    batch = batch_of_step(0)
+    key = jax.random.PRNGKey(0)
+    loss_only = jax.jit(lambda p, b: ssd_train.batch_loss(config, p, b, key)[0])
+    grads = jax.jit(jax.grad(lambda p, b: ssd_train.batch_loss(config, p, b, key)[0]))
+    forward_ms = time_pure(lambda: loss_only(params, batch), repeats)
+    backward_ms = time_pure(lambda: grads(params, batch), repeats)
+    step = time_steps(ssd_train.train_step(config), ssd_train.fresh_state(config, dataset.num_objects),
+                      batch_of_step, repeats)
+    num_contacts = int(scenes["contact"].shape[1])
+    flops = ssd_step_flops(params, config, num_contacts)
+    step_ms = step["median_ms"]
+    gflops = flops / (step_ms * 1e-3) / 1e9
+    steps_per_epoch, _ = ssd_train.schedule(num_scenes, config)
+    paper_steps = paper_epochs * steps_per_epoch
+    return {
+        "preset": preset,
+        "batch_size": config.batch_size,
+        "query_points_per_scene": config.query_points,
+        "contact_points": num_contacts,
+        "step_ms": step_ms,
+        "step_min_ms": step["min_ms"],
+        "scenes_per_s": config.batch_size / (step_ms * 1e-3),
+        "query_points_per_s": config.batch_size * config.query_points / (step_ms * 1e-3),
+        "gflop_per_step": flops / 1e9,
+        "gflops": gflops,
+        "fraction_of_matmul": gflops / reference_gflops,
+        "breakdown_ms": {
+            "forward (loss)": forward_ms,
+            "forward + backward": backward_ms,
+            "whole step (+ Adam, donation)": step_ms,
+        },
+        "paper_preset_steps": paper_steps,
+        "paper_preset_minutes": paper_steps * step_ms * 1e-3 / 60,
+        "paper_preset_scenes": num_scenes,
+        "repeats": step["repeats"],
+    }
+
+
+def _virdo_stage(networks: VirdoNetworks, params: dict, nominal, deformed, repeats: int) -> dict:
+    """Median step times (ms) of VIRDO's stage 1 and stage 2 for one config."""
+    packed_nominal = virdo_data.pack(nominal)
+    row_of_object = {s.object_id: i for i, s in enumerate(nominal)}
+    packed_deformed = virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed])
+    pre_step, pre_optimizer = virdo_train.pretrain_step(networks)
+    pre_state = training.create_state(  # a copy: the step donates it, stage 2 needs the original
+        jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in virdo_train.PRETRAIN_PARTS}),
+        pre_optimizer, 0,
+    )
+    pretrain = time_steps(
+        pre_step, pre_state,
+        lambda k: {"data": packed_nominal, "index": jnp.int32(k % packed_nominal.num_scenes)},
+        repeats,
+    )
+    frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
+    main_fn, main_optimizer = virdo_train.main_step(networks)
+    main_state = training.create_state(
+        {k: params[k] for k in virdo_train.MAIN_PARTS}, main_optimizer, 1
+    )
+    main = time_steps(
+        main_fn, main_state,
+        lambda k: {"data": packed_deformed, "nominal": packed_nominal, "frozen": frozen,
+                   "index": jnp.int32(k % packed_deformed.num_scenes)},
+        repeats,
+    )
+    return {"pretrain_step_ms": pretrain["median_ms"], "main_step_ms": main["median_ms"]}
+
+
+def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
+                paper_repeats: int) -> dict:
+    """VIRDO per-stage step times at the default and the paper preset; paper-schedule wall time."""
+    nominal = [s for s in dataset.scenes if s.is_nominal]
+    deformed = [s for s in dataset.scenes if not s.is_nominal]
+    rows = {}
+    for name, count in ((preset, repeats), (paper_preset, paper_repeats)):
+        config = virdo_config.get(name)
+        networks = VirdoNetworks(config)
+        params = networks.init(0, dataset.num_objects)
+        times = _virdo_stage(networks, params, nominal, deformed, count)
+        points = config.points_per_step or int(np.median([len(s.points) for s in dataset.scenes]))
+        rows[name] = {
+            **times,
+            "query_points_per_step": points,
+            "scenes_per_s": 1e3 / times["main_step_ms"],
+            "query_points_per_s": points * 1e3 / times["main_step_ms"],
+            "pretrain_epochs": config.pretrain_epochs,
+            "main_epochs": config.main_epochs,
+            "schedule_minutes": (
+                config.pretrain_epochs * len(nominal) * times["pretrain_step_ms"]
+                + config.main_epochs * len(deformed) * times["main_step_ms"]
+            ) * 1e-3 / 60,
+            "repeats": count,
+        }
+    default, paper = rows[preset], rows[paper_preset]
+    return {
+        "preset": preset,
+        "scenes_per_s": default["scenes_per_s"],
+        "query_points_per_s": default["query_points_per_s"],
+        "pretrain_step_ms": default["pretrain_step_ms"],
+        "main_step_ms": default["main_step_ms"],
+        "default_preset_minutes": default["schedule_minutes"],
+        "paper_preset_minutes": paper["schedule_minutes"],
+        "presets": rows,
+        "nominal_scenes": len(nominal),
+        "deformed_scenes": len(deformed),
+    }
+
+
+def _dataset(path: str | None, quick: bool) -> tuple[Dataset, str]:
+    if path is not None:
+        return load(path), str(path)
+    from ssd_jax import sim
+
+    if quick:
+        return sim.generate("tiny", progress=False), "simulator preset 'tiny' (in memory)"
+    default = sim.default_dataset_path("paper")
+    return load(default), str(default)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", help="write the results as JSON here")
+    parser.add_argument("--data", help="dataset (.npz or VIRDO pickle); default: the simulator's paper data")
+    parser.add_argument("--repeats", type=int, default=20, help="timed SSD steps (median)")
+    parser.add_argument("--virdo-repeats", type=int, default=5,
+                        help="timed VIRDO steps per stage at the default preset")
+    parser.add_argument("--virdo-paper-repeats", type=int, default=2,
+                        help="timed VIRDO steps per stage at the paper preset (every query point)")
+    parser.add_argument("--quick", action="store_true",
+                        help="tiny data and networks (a check that the benchmark runs, not a measurement)")
+    args = parser.parse_args(argv)
+    dataset, data_name = _dataset(args.data, args.quick)
+    if args.quick:
+        ssd_preset, virdo_preset, virdo_paper = "smoke", "smoke", "smoke"
+        repeats, virdo_repeats, paper_repeats = 2, 1, 1
+    else:
+        ssd_preset, virdo_preset, virdo_paper = "cpu", "cpu", "paper"
+        repeats, virdo_repeats, paper_repeats = args.repeats, args.virdo_repeats, args.virdo_paper_repeats
+    machine = machine_info(256 if args.quick else 1024)
+    paper_epochs = ssd_config.preset("paper").epochs
+    ssd = bench_ssd(dataset, ssd_preset, repeats, machine["matmul_gflops"], paper_epochs)
+    virdo = bench_virdo(dataset, virdo_preset, virdo_paper, virdo_repeats, paper_repeats)
+    result = {"machine": machine, "ssd": ssd, "virdo": virdo, "data": data_name, "quick": args.quick}
+    print(f"data: {data_name} ({len(dataset)} scenes)")
+    print(f"matmul reference: {machine['matmul_gflops']:.1f} GFLOP/s ({machine['cpu_count']} CPUs)")
+    print(markdown_table(
+        ["method / step", "ms / step", "scenes / s", "query points / s", "GFLOP/s", "of matmul"],
+        [[f"SSD ({ssd_preset}, batch {ssd['batch_size']})", ssd["step_ms"], ssd["scenes_per_s"],
+          ssd["query_points_per_s"], ssd["gflops"], ssd["fraction_of_matmul"]]]
+        + [[f"VIRDO {stage} ({name}, {row['query_points_per_step']} points)", row[f"{stage}_step_ms"],
+            1e3 / row[f"{stage}_step_ms"], row["query_points_per_step"] * 1e3 / row[f"{stage}_step_ms"],
+            "", ""]
+           for name, row in virdo["presets"].items() for stage in ("pretrain", "main")],
+    ))
+    print("SSD step breakdown (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in ssd["breakdown_ms"].items()))
+    print(f"paper-preset training estimate: SSD {ssd['paper_preset_minutes']:.1f} min "
+          f"({ssd['paper_preset_steps']} steps); VIRDO {virdo['paper_preset_minutes']:.0f} min "
+          f"(no early stop)")
+    write_json(result, args.json)
+    return result
+
+
+if __name__ == "__main__":
+    main()
