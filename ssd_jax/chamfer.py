@@ -16,12 +16,19 @@ everywhere without storing any distance matrix for the backward pass.
 Padded clouds carry boolean masks (True = a real point). A masked-out point of
 A does not enter the mean, a masked-out point of B is never a nearest
 neighbour. Every cloud must have at least one real point.
+
+``chamfer_distance_kdtree(a, b)`` is the same distance for evaluation, on the
+host: exact nearest neighbours from a k-d tree (SciPy) in float64, no
+gradient, about a hundred times faster than the dense search for the
+metric's 10k x 25k clouds on a CPU.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
 
 DEFAULT_CHUNK_SIZE = 1024
 
@@ -124,3 +131,14 @@ def chamfer_distance(
     forward = one_way(a, b, a_mask, b_mask, chunk_size)
     backward = one_way(b, a, b_mask, a_mask, chunk_size)
     return 0.5 * (forward + backward)
+
+
+def chamfer_distance_kdtree(a: np.ndarray, b: np.ndarray) -> float:
+    """``chamfer_distance(a, b)`` for (n, 3) and (m, 3) host arrays, by k-d tree search in float64."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != 3 or b.shape[1] != 3 or not len(a) or not len(b):
+        raise ValueError(f"chamfer_distance_kdtree needs two non-empty (n, 3) clouds, got {a.shape} and {b.shape}")
+    forward, _ = cKDTree(b).query(a)
+    backward, _ = cKDTree(a).query(b)
+    return 0.5 * (float(np.mean(forward**2)) + float(np.mean(backward**2)))

@@ -11,19 +11,19 @@
                                  the object's nominal shape: how hard the data is
 
 Shared by every method (SSD, VIRDO) and the experiments harness. Coordinates
-are the data's normalised frame; ``chamfer_distance`` is the project's
-(``ssd_jax.chamfer``): the mean of the two one-way mean squared distances.
+are the data's normalised frame; the distance is the project's
+(``ssd_jax.chamfer``): the mean of the two one-way mean squared distances,
+here by its exact k-d tree search (``chamfer_distance_kdtree``).
 """
 
 from __future__ import annotations
 
 from typing import Callable, Iterable, Sequence
 
-import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from ssd_jax.chamfer import chamfer_distance
+from ssd_jax.chamfer import chamfer_distance_kdtree
 from ssd_jax.data import Dataset, Scene
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 
@@ -45,8 +45,7 @@ def chamfer_x1e3(
 ) -> float:
     """Chamfer distance x 1e3 between ``num_points`` points sampled on ``mesh`` and ``scene.surface``."""
     sampled = sample_mesh_surface(mesh, num_points, seed)
-    distance = chamfer_distance(jnp.asarray(sampled), jnp.asarray(scene.surface))
-    return 1e3 * float(distance)
+    return 1e3 * chamfer_distance_kdtree(sampled, scene.surface)
 
 
 def summarize(values: Iterable[float]) -> tuple[float, float]:
@@ -128,6 +127,5 @@ def nominal_shape_x1e3(
         nominal = dataset.nominal(object_id).surface
         drawn = nominal[rng.choice(len(nominal), min(num_points, len(nominal)), replace=False)]
         for scene in dataset.deformed(object_id):
-            distance = chamfer_distance(jnp.asarray(drawn), jnp.asarray(scene.surface))
-            scores[(object_id, scene.deform_id)] = 1e3 * float(distance)
+            scores[(object_id, scene.deform_id)] = 1e3 * chamfer_distance_kdtree(drawn, scene.surface)
     return scores

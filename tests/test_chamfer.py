@@ -229,3 +229,24 @@ def test_distance_matmul_asks_for_full_float32_precision():
     assert jaxpr.count("dot_general") == jaxpr.count(
         "precision=(Precision.HIGHEST, Precision.HIGHEST)"
     )
+
+
+@SETTINGS
+@given(clouds(NUM_A), clouds(NUM_B))
+def test_kdtree_evaluation_equals_brute_force_reference(a, b):
+    np.testing.assert_allclose(chamfer.chamfer_distance_kdtree(a, b), brute_chamfer(a, b),
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_kdtree_evaluation_equals_dense_search_on_large_clouds():
+    rng = np.random.default_rng(5)
+    a = rng.uniform(-1, 1, (3000, 3)).astype(np.float32)
+    b = rng.uniform(-1, 1, (5000, 3)).astype(np.float32)
+    np.testing.assert_allclose(chamfer.chamfer_distance_kdtree(a, b),
+                               float(chamfer_distance(a, b)), rtol=1e-5)
+
+
+@pytest.mark.parametrize("shapes", [((0, 3), (4, 3)), ((4, 3), (0, 3)), ((4, 2), (4, 3))])
+def test_kdtree_evaluation_refuses_empty_or_misshapen_clouds(shapes):
+    with pytest.raises(ValueError, match="non-empty"):
+        chamfer.chamfer_distance_kdtree(np.zeros(shapes[0]), np.zeros(shapes[1]))
