@@ -1,0 +1,80 @@
+"""The SSD command line end to end on tiny sphere data: train, render a PLY, evaluate, refuse bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from ssd_jax import __main__ as cli
+from ssd_jax import render
+from ssd_jax.data import save
+from ssd_jax.ssd import config as ssd_config
+from tests.helpers import make_dataset
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cli")
+    data = folder / "spheres.npz"
+    save(make_dataset(num_objects=2, num_deformations=3), data)
+    run = folder / "run"
+    cli.main(["train", "--data", str(data), "--split", "known", "--out", str(run),
+              "--preset", "smoke"])
+    return folder, run
+
+
+def test_train_writes_a_resumable_run(trained_run):
+    _, run = trained_run
+    assert (run / "config.json").is_file() and (run / "checkpoints").is_dir()
+    assert json.loads((run / cli.CLI_FILE).read_text())["split"] == "known"
+
+
+def test_render_writes_a_watertight_template_mesh(trained_run):
+    folder, run = trained_run
+    out = folder / "shape.ply"
+    cli.main(["render", "--run", str(run), "--object", "1", "--force", "0.5,1.0,0", "--out", str(out)])
+    mesh = trimesh.load(out, force="mesh", process=False)
+    template = render.cylinder_template(ssd_config.preset("smoke").template_vertices)
+    assert mesh.is_watertight
+    assert len(mesh.faces) == len(template.faces) and len(mesh.vertices) == len(template.vertices)
+
+
+def test_render_with_a_contact_file(trained_run):
+    folder, run = trained_run
+    contact = folder / "contact.txt"
+    np.savetxt(contact, [[0.1, 0.0, 0.4], [0.12, 0.0, 0.41]])
+    out = folder / "pressed.ply"
+    cli.main(["render", "--run", str(run), "--object", "0", "--force", "0,2,0", "--contact", str(contact),
+              "--out", str(out)])
+    assert trimesh.load(out, force="mesh", process=False).is_watertight
+
+
+def test_evaluate_scores_every_test_scene(trained_run):
+    _, run = trained_run
+    cli.main(["evaluate", "--run", str(run), "--points", "500"])
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["nominal"]["count"] == 2 and metrics["deformed"]["count"] == 6
+    assert all(entry["cd"] > 0 for entry in metrics["per_scene"])
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--object", "5", "--force", "0,1,0"], "objects 0..1"),
+    (["--object", "0", "--force", "0,1"], "three"),
+    (["--object", "0", "--force", "0,nan,0"], "finite"),
+])
+def test_render_refuses_bad_input_naming_it(trained_run, arguments, message, capsys):
+    folder, run = trained_run
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["render", "--run", str(run), *arguments, "--out", str(folder / "bad.ply")])
+    assert message in str(exit_info.value) + capsys.readouterr().err
+    assert not (folder / "bad.ply").exists()
+
+
+def test_render_refuses_a_malformed_contact_file(trained_run):
+    folder, run = trained_run
+    contact = folder / "flat.txt"
+    np.savetxt(contact, [[0.1, 0.0], [0.2, 0.1]])
+    with pytest.raises(SystemExit, match="contact points must be a non-empty"):
+        cli.main(["render", "--run", str(run), "--object", "0", "--force", "0,1,0",
+                  "--contact", str(contact), "--out", str(folder / "bad.ply")])
