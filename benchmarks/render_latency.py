@@ -91,6 +91,7 @@ def bench_ssd(preset: str, repeats: int, batch: int, vertex_counts, reference_gf
         })
     default = min(rows, key=lambda r: abs(r["vertices"] - config.template_vertices))
     template = jnp.asarray(render.cylinder_template(config.template_vertices).vertices, jnp.float32)
+    breakdown = render_breakdown(params, template, _ssd_inputs(config, 1, num_contacts), repeats)
     batch_inputs = _ssd_inputs(config, batch, num_contacts)
     batch_timing = time_call(
         lambda: render.render_vertices(params, template, *batch_inputs), max(3, repeats // 4)
@@ -106,7 +107,24 @@ def bench_ssd(preset: str, repeats: int, batch: int, vertex_counts, reference_gf
         "batch_per_shape_ms": batch_timing["median_ms"] / batch,
         "batch_gflops": batch_gflops,
         "batch_fraction_of_matmul": batch_gflops / reference_gflops,
+        "breakdown_ms": breakdown,
         "repeats": repeats,
+    }
+
+
+def render_breakdown(params: dict, template: jax.Array, inputs, repeats: int) -> dict:
+    """Where one render's time goes: the force code alone, OD on the template alone, and both."""
+    ids, contacts, masks, forces = inputs
+    force_code = jax.jit(ssd_model.force_code)
+    displace = jax.jit(ssd_model.displace)
+    z = force_code(params, contacts[0], masks[0], forces[0])
+    return {
+        "force code (F on the contacts, once)": time_call(
+            lambda: force_code(params, contacts[0], masks[0], forces[0]), repeats)["median_ms"],
+        "OD on every vertex (Psi once + OD)": time_call(
+            lambda: displace(params, ids[0], z, template), repeats)["median_ms"],
+        "whole render": time_call(
+            lambda: render.render_vertices(params, template, *inputs), repeats)["median_ms"],
     }
 
 
@@ -195,6 +213,8 @@ def main(argv=None) -> dict:
             ssd["batch_gflops"], ssd["batch_fraction_of_matmul"]]]
         + [["VIRDO", f"{r['resolution']}^3 grid", r["single_ms"], "", ""] for r in virdo_rows],
     ))
+    print("SSD render breakdown (ms): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in ssd["breakdown_ms"].items()))
     print(f"SSD ({ssd['vertices']} vertices) is {result['ssd_speedup_over_virdo']:.0f}x faster than "
           f"VIRDO at {virdo['resolution']}^3")
     write_json(result, args.json)
