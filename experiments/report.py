@@ -5,9 +5,11 @@ side by side (Table III with *No deformed* as k = 0, for the paper's target
 object 2; other targets in a table of their own), the list of every run with
 its budget, failures and wall times, and the runs' figures. Where several
 runs fill the same cell (same experiment, split and options), the newest
-one (by its ``finished`` time) is shown and all are listed.
+one (by its ``finished`` time) is shown and all are listed; ``--preset``
+fills the tables from the runs of one training budget only (every run is
+still listed).
 
-    python -m experiments.report [--results DIR]
+    python -m experiments.report [--results DIR] [--preset paper|cpu|smoke]
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import json
 from pathlib import Path
 
 from experiments import paper_numbers, tables
-from experiments.common import RESULTS_ROOT
+from experiments.common import EXPERIMENT_PRESETS, RESULTS_ROOT
 
 REPORT_NAME = "REPORT.md"
 
@@ -87,14 +89,20 @@ def comparisons(table_one, table_two: dict, table_three: dict) -> list[str]:
     return [line for line in lines if line is not None]
 
 
-def build_report(results_root: Path) -> str:
-    """The markdown of REPORT.md for the runs under ``results_root``."""
+def build_report(results_root: Path, preset: str | None = None) -> str:
+    """The markdown of REPORT.md for the runs under ``results_root``.
+
+    With ``preset`` the tables hold only runs of that preset; None = any.
+    """
     results_root = Path(results_root)
-    found = find_documents(results_root)
+    every_run = find_documents(results_root)
+    found = [(p, d) for p, d in every_run if preset is None or d.get("preset") == preset]
     shown: list[tuple[Path, dict]] = []
+    budget = "any preset" if preset is None else f"preset `{preset}` only"
     lines = ["# Results: the paper's tables, its numbers beside ours\n",
              "Chamfer distance x 1e3 on normalised coordinates, mean ± std over test scenes "
-             "(failures counted apart, never dropped). Paper: the SSD paper, Section V.\n"]
+             "(failures counted apart, never dropped). Paper: the SSD paper, Section V. "
+             f"Tables from runs of {budget}; every run is listed below.\n"]
 
     table_one = newest(select(found, "shape_recon"))
     lines += ["## Table I: shape reconstruction with known deformations\n",
@@ -152,8 +160,8 @@ def build_report(results_root: Path) -> str:
 
     lines += ["## Ours against the paper (mean CD x 1e3)\n"]
     lines += comparisons(table_one, table_two, table_three) or ["No filled cell yet."]
-    lines += ["", "## Every run\n", runs_table(found)]
-    data_files = sorted({d["data"] for _, d in found if "data" in d})
+    lines += ["", "## Every run\n", runs_table(every_run)]
+    data_files = sorted({d["data"] for _, d in every_run if "data" in d})
     lines += ["Data: " + ", ".join(f"`{path}`" for path in data_files) + "\n"]
     lines.append("## Figures\n")
     for path, document in shown:
@@ -185,11 +193,13 @@ def main(argv: list[str] | None = None) -> Path:
                                      description="gather results/**/metrics.json into REPORT.md")
     parser.add_argument("--results", type=Path, default=RESULTS_ROOT,
                         help="folder searched for metrics.json (default results/)")
+    parser.add_argument("--preset", choices=tuple(EXPERIMENT_PRESETS), default=None,
+                        help="fill the tables from runs of this preset only (default: any)")
     args = parser.parse_args(argv)
     if not Path(args.results).is_dir():
         raise SystemExit(f"{args.results} is not a folder; run an experiment first")
     path = Path(args.results) / REPORT_NAME
-    path.write_text(build_report(args.results))
+    path.write_text(build_report(args.results, args.preset))
     print(f"wrote {path}")
     return path
 

@@ -277,6 +277,15 @@ def test_report_puts_paper_and_ours_side_by_side(oracle_results):
             f"{ratio:.2f}x the paper") in page
 
 
+def test_report_of_one_preset_leaves_other_presets_out_of_the_tables(oracle_results):
+    root, _, documents = oracle_results
+    page = report.build_report(root / "results", preset="paper")  # every run here is 'smoke'
+    assert table_row(page, "| SSD | 0.872")[6] == "not run"
+    assert "preset `paper` only" in page
+    ours = documents["highest_again"]["methods"]["ssd"]
+    assert f"{ours['cd_mean']:.4g} ± {ours['cd_std']:.4g}" in page.split("## Every run")[1]
+
+
 def test_paper_numbers_match_the_paper_text():
     tex = Path(__file__).resolve().parents[2] / "shared" / "paper" / "shape-space-deformer.tex"
     if not tex.is_file():
