@@ -14,7 +14,8 @@ achieved GFLOP/s, counting 3x the forward multiply-adds (forward + the
 backward's two products per layer) of the force encoder on the contact set,
 the hyper-network once, OD on the query and template points, and the
 Chamfer term's distance matrix; the same step split into forward only,
-forward + backward, and the whole step with Adam, to show where the time goes;
+forward + backward (also for the force encoder's and OD's weights alone), and
+the whole step with Adam, to show where the time goes;
 and the wall time of a full ``paper``-preset run on the ``known`` split
 (500 epochs over every scene).
 
@@ -114,6 +115,11 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     grads = jax.jit(jax.grad(lambda p, b: ssd_train.batch_loss(config, p, b, key)[0]))
     forward_ms = time_pure(lambda: loss_only(params, batch), repeats)
     backward_ms = time_pure(lambda: grads(params, batch), repeats)
+    part_ms = {}
+    for part in ("force", "od"):  # the gradient of one part's parameters only
+        part_grad = jax.jit(jax.grad(
+            lambda q, p, b, part=part: ssd_train.batch_loss(config, {**p, part: q}, b, key)[0]))
+        part_ms[part] = time_pure(lambda: part_grad(params[part], params, batch), repeats)
     step = time_steps(ssd_train.train_step(config), ssd_train.fresh_state(config, dataset.num_objects),
                       batch_of_step, repeats)
     num_contacts = int(scenes["contact"].shape[1])
@@ -137,6 +143,8 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
         "breakdown_ms": {
             "forward (loss)": forward_ms,
             "forward + backward": backward_ms,
+            "forward + backward, force encoder weights only": part_ms["force"],
+            "forward + backward, OD weights only": part_ms["od"],
             "whole step (+ Adam, donation)": step_ms,
         },
         "paper_preset_steps": paper_steps,
