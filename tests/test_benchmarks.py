@@ -19,8 +19,9 @@ def test_time_call_waits_for_the_result():
     assert 0 < timing["min_ms"] <= timing["median_ms"] <= timing["max_ms"]
 
 
-def test_render_flops_count_matches_layer_shapes():
-    params = {
+def tiny_ssd_params() -> dict:
+    """SSD parameter kernels of hand-picked shapes (the flop counts only read shapes)."""
+    return {
         "force": {
             "stn_points": [{"kernel": _zeros(3, 4)}],
             "stn_head": [{"kernel": _zeros(4, 9)}],
@@ -31,6 +32,10 @@ def test_render_flops_count_matches_layer_shapes():
         "hyper": [{"kernel": _zeros(18, 8)}],
         "od": {"hidden": [{"kernel": _zeros(3, 6)}], "output": {"kernel": _zeros(6, 3)}},
     }
+
+
+def test_render_flops_count_matches_layer_shapes():
+    params = tiny_ssd_params()
     # per contact 3*4 + 3*5 = 27; once 4*9 + 9*C + 5*4 + 7*12 + 18*8; per vertex 3*6 + 6*3 = 36
     contacts, vertices = 10, 100
     expected = 2 * (27 * contacts + 36 + 9 * contacts + 20 + 84 + 144 + 36 * vertices)
@@ -59,17 +64,7 @@ def test_render_latency_quick_writes_valid_json(tmp_path):
 def test_train_step_flops_count_three_forward_passes_of_the_batch():
     from ssd_jax.ssd import config as ssd_config
 
-    params = {
-        "force": {
-            "stn_points": [{"kernel": _zeros(3, 4)}],
-            "stn_head": [{"kernel": _zeros(4, 9)}],
-            "pointnet": [{"kernel": _zeros(3, 5)}],
-            "contact_code": {"kernel": _zeros(5, 4)},
-            "force_code": {"kernel": _zeros(7, 12)},
-        },
-        "hyper": [{"kernel": _zeros(18, 8)}],
-        "od": {"hidden": [{"kernel": _zeros(3, 6)}], "output": {"kernel": _zeros(6, 3)}},
-    }
+    params = tiny_ssd_params()
     config = ssd_config.preset("smoke", batch_size=2, query_points=10, template_points=5,
                                surface_points=7)
     contacts = 4
