@@ -30,6 +30,7 @@ from pathlib import Path
 import jax
 
 from experiments import common, tables
+from ssd_jax.methods import ReconstructionFailure
 
 EXPERIMENT = "efficiency"
 SOURCE_PREFERENCE = ("shape_recon", "force_gen", "object_gen")
@@ -72,15 +73,18 @@ def _negated_time(iso: str) -> float:
     return -datetime.fromisoformat(iso).timestamp()
 
 
-def time_reconstruction(module, model, scene, repeats: int) -> list[float]:
-    """Seconds of ``repeats`` single-scene reconstructions, after one warm-up (compile) call."""
-    jax.block_until_ready(module.reconstruct(model, [scene]))
+def time_reconstruction(module, model, scene, repeats: int) -> tuple[list[float], str | None]:
+    """Seconds of ``repeats`` single-scene reconstructions, after one warm-up (compile) call,
+    and the failure's reason when the method gives no mesh for the scene (None otherwise):
+    the time of a failed reconstruction is not a rendering time."""
+    (warm_up,) = jax.block_until_ready(module.reconstruct(model, [scene]))
+    failure = warm_up.reason if isinstance(warm_up, ReconstructionFailure) else None
     seconds = []
     for _ in range(repeats):
         started = time.perf_counter()
         jax.block_until_ready(module.reconstruct(model, [scene]))
         seconds.append(time.perf_counter() - started)
-    return seconds
+    return seconds, failure
 
 
 def measure_method(method: str, run: dict | None, settings: common.Settings, out_dir: Path,
@@ -102,7 +106,7 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
                          f"{source['metrics']} recorded {source['epochs']}; rerun that experiment")
     deformed = [s for s in split.test.scenes if not s.is_nominal] or list(split.test.scenes)
     scene = deformed[0]
-    seconds = time_reconstruction(module, model, scene, repeats)
+    seconds, failure = time_reconstruction(module, model, scene, repeats)
     return {
         "params": int(model.num_params),
         "train_seconds": float(model.train_seconds),
@@ -111,6 +115,7 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
         "render_seconds": statistics.median(seconds),
         "render_seconds_all": seconds,
         "render_repeats": repeats,
+        "render_failure": failure,
         "render_scene": {"object_id": scene.object_id, "deform_id": scene.deform_id},
         "preset": preset,
         "run_dir": str(run_dir),
@@ -132,7 +137,8 @@ def render_table(document: dict) -> str:
         source = entry["source_metrics"] or "trained by this run on split `known`"
         lines.append(f"- {method}: {entry['epochs']} epochs on {entry['num_train_scenes']} scenes, "
                      f"preset `{entry['preset']}`, from {source}; render times (s) "
-                     + ", ".join(f"{s:.4g}" for s in entry["render_seconds_all"]))
+                     + ", ".join(f"{s:.4g}" for s in entry["render_seconds_all"])
+                     + (f"; no mesh: {entry['render_failure']}" if entry.get("render_failure") else ""))
     lines.append("\nEvery run found:\n")
     lines.append("| metrics | method | preset | params | epochs | training s |")
     lines.append("|---|---|---|---|---|---|")

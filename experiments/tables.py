@@ -107,7 +107,7 @@ def table_iv(entries: dict[str, dict]) -> str:
         ours = [NOT_RUN] * 3 if entry is None else [
             fmt_params(entry["params"]),
             f"{entry['train_seconds'] / 3600:.3f}",
-            f"{entry['render_seconds']:.3g}",
+            f"{entry['render_seconds']:.3g}" + (" (no mesh)" if entry.get("render_failure") else ""),
         ]
         rows.append([paper_numbers.METHOD_NAMES[method], paper["params"], ours[0],
                      paper["train_hours"], ours[1], paper["render_seconds"], ours[2]])

@@ -26,7 +26,7 @@ import pytest
 import trimesh
 
 from experiments import common, efficiency, force_gen, object_gen, paper_numbers, report
-from experiments import shape_recon
+from experiments import shape_recon, tables
 from ssd_jax.data import Dataset, save
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from tests.helpers import make_forces, make_sphere_scene
@@ -237,6 +237,21 @@ def test_efficiency_reads_the_full_training_run(oracle_results):
     assert len(entry["render_seconds_all"]) == common.EXPERIMENT_PRESETS["smoke"].render_repeats
     assert entry["render_seconds"] == pytest.approx(np.median(entry["render_seconds_all"]))
     assert (root / "results" / "efficiency" / "table.md").is_file()
+
+
+def test_efficiency_flags_a_reconstruction_that_gives_no_mesh():
+    from types import SimpleNamespace
+
+    from ssd_jax.methods import ReconstructionFailure
+
+    scene = SimpleNamespace(object_id=2, deform_id=50)
+    failing = SimpleNamespace(reconstruct=lambda model, scenes: [
+        ReconstructionFailure(2, 50, "no surface")])
+    seconds, failure = efficiency.time_reconstruction(failing, None, scene, repeats=3)
+    assert len(seconds) == 3 and failure == "no surface"
+    row = tables.table_iv({"virdo": {"params": 52_376_021, "train_seconds": 3600.0,
+                                     "render_seconds": 0.5, "render_failure": "no surface"}})
+    assert "0.5 (no mesh)" in row
 
 
 def table_row(page: str, start: str) -> list[str]:
