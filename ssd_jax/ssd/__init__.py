@@ -22,7 +22,7 @@ from ssd_jax.data import Dataset, Scene
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.config import SSDConfig, preset as make_preset
-from ssd_jax.ssd.train import Run, contact_points, load_run, train_ssd
+from ssd_jax.ssd.train import Run, contact_points, load_trivial_contacts, train_ssd
 
 METHOD = "ssd"
 SHAPES_PER_CALL = 16  # shapes rendered per compiled call (bounds memory)
@@ -87,7 +87,8 @@ def render_shapes(
 
 def reconstruct(model: TrainedModel, scenes: Sequence[Scene]) -> list[trimesh.Trimesh | ReconstructionFailure]:
     """One mesh per scene from its object id, contact points and force (a nominal scene: the trivial patch)."""
-    run = load_run(model.out_dir)
+    patches = load_trivial_contacts(model.out_dir)
+    num_objects = int(model.params["alpha"].shape[0])
     config: SSDConfig = model.config
     template = render.cylinder_template(
         config.template_vertices, config.template_radius, config.template_height
@@ -95,10 +96,10 @@ def reconstruct(model: TrainedModel, scenes: Sequence[Scene]) -> list[trimesh.Tr
     results: list[trimesh.Trimesh | ReconstructionFailure | None] = [None] * len(scenes)
     renderable = []
     for position, scene in enumerate(scenes):
-        if scene.object_id >= run.num_objects:
+        if scene.object_id >= num_objects:
             results[position] = ReconstructionFailure(
                 scene.object_id, scene.deform_id,
-                f"object {scene.object_id} has no code (trained on {run.num_objects} objects)",
+                f"object {scene.object_id} has no code (trained on {num_objects} objects)",
             )
         else:
             renderable.append(position)
@@ -106,7 +107,7 @@ def reconstruct(model: TrainedModel, scenes: Sequence[Scene]) -> list[trimesh.Tr
         chosen = [scenes[p] for p in renderable]
         vertices = render_shapes(
             model.params, config, [s.object_id for s in chosen],
-            [contact_points(s, run.trivial_contacts, config.max_contact_points) for s in chosen],
+            [contact_points(s, patches, config.max_contact_points) for s in chosen],
             [s.force for s in chosen],
         )
         for position, scene, shape in zip(renderable, chosen, vertices):

@@ -239,6 +239,15 @@ def train_ssd(
     )
 
 
+def load_trivial_contacts(run_dir: str | Path) -> dict[int, np.ndarray]:
+    """The run's nominal contact patch of every object: object id -> (K, 3)."""
+    patches_path = Path(run_dir) / TRIVIAL_CONTACTS_FILE
+    if not patches_path.exists():
+        raise FileNotFoundError(f"{patches_path}: missing (the run's nominal contact patches)")
+    with np.load(patches_path) as stored:
+        return {int(k): stored[k] for k in stored.files}
+
+
 def load_run(run_dir: str | Path) -> Run:
     """The latest checkpoint of an SSD run, with its config and nominal contact patches."""
     run_dir = Path(run_dir)
@@ -251,11 +260,7 @@ def load_run(run_dir: str | Path) -> Run:
     if restored is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint yet")
     state, train_seconds = restored
-    patches_path = run_dir / TRIVIAL_CONTACTS_FILE
-    if not patches_path.exists():
-        raise FileNotFoundError(f"{patches_path}: missing (the run's nominal contact patches)")
-    with np.load(patches_path) as stored:
-        patches = {int(k): stored[k] for k in stored.files}
+    patches = load_trivial_contacts(run_dir)
     steps_per_epoch, _ = schedule(int(record["num_scenes"]), config)
     epochs = int(state.step) / steps_per_epoch
     return Run(
