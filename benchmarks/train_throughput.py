@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import machine_info, markdown_table, write_json
+from benchmarks.common import machine_info, markdown_table, time_call, write_json
 from benchmarks.render_latency import ssd_render_flops
 from ssd_jax import render, training
 from ssd_jax.data import Dataset, load
@@ -65,17 +65,6 @@ def time_steps(step_fn, state, batch_of_step, repeats: int, warmup: int = 2) -> 
         if k >= warmup:
             samples.append((time.perf_counter() - start) * 1e3)
     return {"median_ms": statistics.median(samples), "min_ms": min(samples), "repeats": repeats}
-
-
-def time_pure(fn, repeats: int, warmup: int = 2) -> float:
-    """Median wall time (ms) of a pure jitted ``fn()``."""
-    samples = []
-    for k in range(warmup + repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        if k >= warmup:
-            samples.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(samples)
 
 
 def ssd_step_flops(params: dict, config: ssd_config.SSDConfig, num_contacts: int) -> int:
@@ -113,13 +102,13 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     key = jax.random.PRNGKey(0)
     loss_only = jax.jit(lambda p, b: ssd_train.batch_loss(config, p, b, key)[0])
     grads = jax.jit(jax.grad(lambda p, b: ssd_train.batch_loss(config, p, b, key)[0]))
-    forward_ms = time_pure(lambda: loss_only(params, batch), repeats)
-    backward_ms = time_pure(lambda: grads(params, batch), repeats)
+    forward_ms = time_call(lambda: loss_only(params, batch), repeats)["median_ms"]
+    backward_ms = time_call(lambda: grads(params, batch), repeats)["median_ms"]
     part_ms = {}
     for part in ("force", "od"):  # the gradient of one part's parameters only
         part_grad = jax.jit(jax.grad(
             lambda q, p, b, part=part: ssd_train.batch_loss(config, {**p, part: q}, b, key)[0]))
-        part_ms[part] = time_pure(lambda: part_grad(params[part], params, batch), repeats)
+        part_ms[part] = time_call(lambda: part_grad(params[part], params, batch), repeats)["median_ms"]
     step = time_steps(ssd_train.train_step(config), ssd_train.fresh_state(config, dataset.num_objects),
                       batch_of_step, repeats)
     num_contacts = int(scenes["contact"].shape[1])
