@@ -7,9 +7,15 @@ when the SDF does not change sign on the grid. Here:
 
 * the SDF is evaluated by a jitted function on chunks of a fixed size (the
   last chunk padded), so every call has one shape and compiles once;
-* no sign change, a non-finite SDF, an empty mesh, or a mesh that is not
-  watertight (an open surface, e.g. one cut by the grid's boundary) give a
-  ``ReconstructionFailure`` with the reason, never a silent drop;
+* the grid is closed: one layer of "outside" values is added around it, so
+  an SDF still negative on the grid's boundary (a learned SDF extrapolated
+  past the end of a utensil's handle, say) gives a surface capped at the
+  boundary, inside [-1, 1]^3, rather than an open one. VIRDO's mesher leaves
+  such a surface open; its evaluation samples points on the mesh and never
+  asks for a closed one, while here every reconstruction must be watertight;
+* no sign change, a non-finite SDF, an empty mesh, or a mesh that is still
+  not watertight give a ``ReconstructionFailure`` with the reason, never a
+  silent drop;
 * VIRDO evaluates every vertex marching cubes returns, floaters included, so
   every connected component is kept by default (``keep_largest_component``
   drops all but the largest, by face count, when asked).
@@ -28,6 +34,7 @@ import trimesh
 from ssd_jax.methods import ReconstructionFailure
 
 SdfFn = Callable[[jax.Array], jax.Array]  # (chunk, 3) float32 -> (chunk,) float32
+OUTSIDE = 1.0  # value of the layer that closes the grid: far outside any surface in [-1, 1]^3
 
 
 def grid_points(resolution: int) -> np.ndarray:
@@ -144,8 +151,11 @@ def mesh_from_grid(
     if not low < 0.0 < high:
         return failure(f"no surface: the SDF does not change sign (min {low:.4g}, max {high:.4g})")
     spacing = 2.0 / (resolution - 1)
-    vertices, faces, _, _ = skimage.measure.marching_cubes(values, level=0.0, spacing=(spacing,) * 3)
-    mesh = trimesh.Trimesh(vertices - 1.0, faces, process=True)
+    closed = np.pad(values, 1, constant_values=OUTSIDE)
+    vertices, faces, _, _ = skimage.measure.marching_cubes(closed, level=0.0, spacing=(spacing,) * 3)
+    # The caps on the boundary lie within spacing * |sdf| / OUTSIDE of it; clip them onto it.
+    vertices = np.clip(vertices - 1.0 - spacing, -1.0, 1.0)
+    mesh = trimesh.Trimesh(vertices, faces, process=True)
     if len(mesh.faces) == 0:
         return failure("no surface: empty mesh")
     if keep_largest_component:
@@ -153,7 +163,7 @@ def mesh_from_grid(
     if not mesh.is_watertight:
         return failure(
             f"mesh is not watertight ({len(mesh.faces)} faces, {len(mesh.split(only_watertight=False))} "
-            "components); the surface is open, e.g. cut by the grid's boundary"
+            "components); the surface has holes or non-manifold edges"
         )
     return mesh
 
