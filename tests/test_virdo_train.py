@@ -7,10 +7,12 @@ the analytic sphere, never with the code's own output.
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import trimesh
 
 from ssd_jax import training, virdo
@@ -162,3 +164,21 @@ def test_fit_writes_both_stages_and_a_refit_reuses_them(tmp_path):
     for stage, log in logs.items():
         assert (tmp_path / stage / training.LOG_FILE).read_text() == log, stage
     assert not any_leaf_changed(model.params, again.params)
+
+
+def test_a_pretraining_run_is_reused_when_only_main_stage_settings_change(tmp_path):
+    dataset = make_dataset(num_objects=2, num_deformations=2)
+    model = virdo.fit(dataset, tmp_path, SMOKE, progress=False)
+    pretrain_log = (tmp_path / "pretrain" / training.LOG_FILE).read_text()
+    shutil.rmtree(tmp_path / "main")
+
+    longer_main = dataclasses.replace(SMOKE, main_epochs=2, main_lr=1e-4, mesh_resolution=16)
+    again = virdo.fit(dataset, tmp_path, longer_main, progress=False)
+    assert (tmp_path / "pretrain" / training.LOG_FILE).read_text() == pretrain_log
+    for part in PRETRAIN_PARTS:
+        assert not any_leaf_changed(model.params[part], again.params[part]), part
+    main_log = (tmp_path / "main" / training.LOG_FILE).read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in main_log] == [1, 2]
+
+    with pytest.raises(training.RunMismatchError, match="k_sdf"):
+        virdo.fit(dataset, tmp_path, dataclasses.replace(longer_main, k_sdf=1.0), progress=False)

@@ -7,10 +7,11 @@ few fields:
     paper  the published schedule: 10,000 pretraining epochs, 4,000 main
            epochs, every query point of a scene in every step, rendering at
            256^3, pretraining stopped early as VIRDO's code does.
-    cpu    the default on a 2-core CPU. Same networks, losses, weights,
-           learning rates and one-scene-per-step schedule, but far fewer
-           epochs and a random subset of each scene's query points per step
-           (see the preset's docstring for the budget and why).
+    cpu    the default on a 2-core CPU. Same networks, losses, learning
+           rates and one-scene-per-step schedule, but far fewer epochs, a
+           random subset of each scene's query points per step, and a
+           smaller on-surface weight, without which this budget gives no
+           surface at all (see the preset's docstring for the budget and why).
     smoke  seconds: tiny widths, a handful of steps, coarse rendering; for
            tests and the harness's end-to-end checks only.
 """
@@ -106,29 +107,41 @@ def paper() -> VirdoConfig:
 
 
 def cpu() -> VirdoConfig:
-    """The 2-core CPU default: VIRDO's networks and losses on a far smaller budget.
+    """The 2-core CPU default: VIRDO's networks, losses and schedule shape on a far smaller budget.
 
-    Cost per step (all M ~ 21k query points of a scene): the object SDF main
-    net is ~132k multiply-adds per point, the deformation net ~67k; the normal
-    loss needs the SDF's gradient and the gradient of that, about 4-5 forward
-    passes, so a stage-2 step is ~20 G multiply-adds, seconds on 2 cores, and
-    VIRDO's 4,000 x 144 stage-2 steps would take weeks. This preset keeps one
-    scene per Adam step and every loss, but draws 2,048 query points per step
-    (unbiased for every mean-over-points term) and trains far fewer epochs, so
-    that a whole ``known`` run (6 objects x 24 deformations) takes about a
-    quarter of an hour here. The numbers it gives are those of this budget;
-    ``paper`` is the budget of the published figures.
+    Cost. A step on all M ~ 21k query points of a scene takes ~0.4 s here (the
+    normal loss needs the SDF's gradient and the gradient of that), so
+    VIRDO's 10,000 x 6 pretraining steps and 4,000 x 144 main steps would take
+    weeks. This preset keeps one scene per Adam step, VIRDO's learning rates
+    and every loss, draws 2,048 query points per step (unbiased for every
+    mean-over-points term; ~0.16 s a step of either stage) and trains 600
+    pretraining and 10 main epochs, about a quarter of an hour in all.
+
+    One weight differs: the on-surface term has k_sdf = 3e3 (the weight of
+    that term in SIREN, the code VIRDO's losses come from) instead of VIRDO's
+    6e6. With 6e6 that L1 term is ~1e5 times the normal term, so its gradient
+    decides every Adam step; on the simulated utensils (blades 0.04-0.06
+    thick in normalised units) the cheapest way to keep it small within a
+    few thousand steps is a flat SDF near the object, zero gradient on the
+    surface (normal term stuck at its maximum) and no sign change at all.
+    Measured with 2,048 points per step: at 6e6, 300 pretraining epochs give
+    no sign change on any object, 1,000 a sign change on three of the six
+    and a normal term still at 16.7; a 3e3 -> 6e6 ramp builds the
+    SDF's slope and then flattens it again once the weight passes ~4e4; at
+    3e3 the normal term falls from 16.7 to 1.1 in 600 epochs and the
+    nominal shapes mesh at Chamfer ~0.1 x 1e3. ``paper`` keeps 6e6.
     """
     return dataclasses.replace(
         paper(),
         preset="cpu",
-        pretrain_epochs=300,
-        main_epochs=2,
+        k_sdf=3e3,
+        pretrain_epochs=600,
+        main_epochs=10,
         points_per_step=2048,
         pretrain_stop_chamfer=None,
         mesh_resolution=128,
         narrow_band=True,
-        checkpoint_every=300,
+        checkpoint_every=600,
     )
 
 

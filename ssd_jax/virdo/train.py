@@ -53,10 +53,24 @@ def _check_training_set(train: Dataset) -> None:
             )
 
 
+# Fields that stage 1 never reads: a pretraining run stays valid (and is resumed or reused)
+# when only these change. The main-stage networks are drawn after the object networks, so
+# their sizes do not change the object networks' initial values either.
+MAIN_STAGE_FIELDS = (
+    "contact_code_size", "force_code_size", "deform_hidden", "deform_hidden_layers", "k_cd",
+    "main_epochs", "main_lr", "mesh_resolution", "render_chunk", "keep_largest_component",
+    "narrow_band", "preset",
+)
+
+
 def _run_config(config: VirdoConfig, stage: str, seed: int, scenes) -> dict:
-    """What makes a stage's run: the config, the stage, the seed and the scenes trained on."""
+    """What makes a stage's run: the config (for stage 1, without MAIN_STAGE_FIELDS), the
+    stage, the seed and the scenes trained on."""
+    fields = dataclasses.asdict(config)
+    if stage == "pretrain":
+        fields = {k: v for k, v in fields.items() if k not in MAIN_STAGE_FIELDS}
     return {
-        **dataclasses.asdict(config),
+        **fields,
         "stage": stage,
         "seed": seed,
         "scenes": [[s.object_id, s.deform_id] for s in scenes],
