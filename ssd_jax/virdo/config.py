@@ -119,17 +119,17 @@ def cpu() -> VirdoConfig:
 
     One weight differs: the on-surface term has k_sdf = 3e3 (the weight of
     that term in SIREN, the code VIRDO's losses come from) instead of VIRDO's
-    6e6. With 6e6 that L1 term is ~1e5 times the normal term, so its gradient
-    decides every Adam step; on the simulated utensils (blades 0.04-0.06
-    thick in normalised units) the cheapest way to keep it small within a
-    few thousand steps is a flat SDF near the object, zero gradient on the
-    surface (normal term stuck at its maximum) and no sign change at all.
+    6e6. At 6e6 that L1 term's weight is ~1e5 times the normal term's, so its
+    gradient decides every Adam step; on the simulated utensils (blades
+    0.04-0.06 thick in normalised units) the cheapest way to keep it small
+    within a few thousand steps is a flat SDF near the object, zero gradient
+    on the surface (normal term stuck at its maximum) and no sign change.
     Measured with 2,048 points per step: at 6e6, 300 pretraining epochs give
-    no sign change on any object, 1,000 a sign change on three of the six
-    and a normal term still at 16.7; a 3e3 -> 6e6 ramp builds the
-    SDF's slope and then flattens it again once the weight passes ~4e4; at
-    3e3 the normal term falls from 16.7 to 1.1 in 600 epochs and the
-    nominal shapes mesh at Chamfer ~0.1 x 1e3. ``paper`` keeps 6e6.
+    no sign change on any object, 1,000 a sign change on three of the six and
+    a normal term still at 16.7; a 3e3 -> 6e6 ramp builds the SDF's slope and
+    flattens it again once the weight passes ~4e4; at 3e3 the normal term
+    falls from 16.7 to 1.1 in 600 epochs and the nominal shapes mesh at
+    Chamfer ~0.1 x 1e3. ``paper`` keeps 6e6.
     """
     return dataclasses.replace(
         paper(),
