@@ -55,7 +55,9 @@ def test_narrow_band_gives_the_dense_mesh_of_a_true_sdf():
     np.testing.assert_array_equal(band[near], dense[near])
     mesh_dense = render(sphere_sdf, 0, None, RESOLUTION, CHUNK)
     mesh_band = render(sphere_sdf, 0, None, RESOLUTION, CHUNK, narrow_band=True)
-    np.testing.assert_allclose(np.sort(mesh_band.vertices, 0), np.sort(mesh_dense.vertices, 0), atol=1e-6)
+    np.testing.assert_allclose(
+        np.sort(mesh_band.vertices, 0), np.sort(mesh_dense.vertices, 0), atol=1e-6
+    )
 
 
 def test_a_solid_cut_by_the_grid_boundary_is_capped_on_it():
