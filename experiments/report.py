@@ -22,6 +22,7 @@ from experiments import paper_numbers, tables
 from experiments.common import EXPERIMENT_PRESETS, RESULTS_ROOT
 
 REPORT_NAME = "REPORT.md"
+TABLE_EXPERIMENTS = ("shape_recon", "force_gen", "object_gen")  # runs with per-method results
 
 
 def find_documents(results_root: Path) -> list[tuple[Path, dict]]:
@@ -87,6 +88,32 @@ def comparisons(table_one, table_two: dict, table_three: dict) -> list[str]:
             lines.append(comparison(label, method, paper_numbers.object_gen(method, k),
                                     document["methods"].get(method)))
     return [line for line in lines if line is not None]
+
+
+def probes_table(probes: list[tuple[Path, dict]]) -> str:
+    """One row per ``experiments.virdo_probe`` run: its weight, and the state at its last record."""
+    header = ["run", "k_sdf", "epochs", "normal term", "surface slope (median)",
+              "interior negative", "nominal meshes", "wall s"]
+    rows = []
+    for path, document in probes:
+        last = document["records"][-1]
+        slopes = [o["surface_slope"] for o in last["objects"].values()]
+        inside = [o["inside_negative"] for o in last["objects"].values()]
+        scores = [m["cd"] for m in document["meshes"].values() if "cd" in m]
+        failed = len(document["meshes"]) - len(scores)
+        meshes = f"{failed} of {len(document['meshes'])} failed"
+        if scores:
+            meshes += f"; CD x 1e3 {min(scores):.3g}-{max(scores):.3g}"
+        start = document["k_sdf_start"]
+        weight = f"{document['config']['k_sdf']:g}" if start is None else (
+            f"{start:g} -> {document['config']['k_sdf']:g}")
+        rows.append([f"`{path.parent}`", weight, str(document["epochs"]),
+                     f"{last['loss/normal']:.2f}", f"{min(slopes):.2f}-{max(slopes):.2f}",
+                     f"{min(inside):.2f}-{max(inside):.2f}", meshes,
+                     f"{document['wall_seconds']:.0f}"])
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
 
 
 def build_report(results_root: Path, preset: str | None = None) -> str:
@@ -158,6 +185,13 @@ def build_report(results_root: Path, preset: str | None = None) -> str:
                      + ", ".join(f"{m}: `{e['source_metrics'] or 'trained by efficiency'}`"
                                  for m, e in document["methods"].items()) + ".\n")
 
+    probes = select(found, "virdo_probe")
+    if probes:
+        lines += ["## VIRDO pretraining probes (`python -m experiments.virdo_probe`)\n",
+                  "Stage 1 on the nominal scenes with the on-surface weight k_sdf; the state at "
+                  "the last record (per-object ranges) and the nominal meshes. A true SDF has "
+                  "surface slope 1 and interior negative 1.\n", probes_table(probes)]
+
     lines += ["## Ours against the paper (mean CD x 1e3)\n"]
     lines += comparisons(table_one, table_two, table_three) or ["No filled cell yet."]
     lines += ["", "## Every run\n", runs_table(every_run)]
@@ -176,7 +210,7 @@ def runs_table(found: list[tuple[Path, dict]]) -> str:
               "training s", "run wall s"]
     rows = []
     for path, document in found:
-        if document["experiment"] == "efficiency":
+        if document.get("experiment") not in TABLE_EXPERIMENTS:
             continue
         for method, entry in document["methods"].items():
             rows.append([f"`{path.parent}`", document["split"], str(document["options"]),

@@ -165,7 +165,7 @@ def main(argv=None) -> None:
                                         else f"failed: {score['failure']}"))
     out.mkdir(parents=True, exist_ok=True)
     document = {
-        "data": str(data_path), "config": dataclasses.asdict(config), "epochs": args.epochs,
+        "experiment": "virdo_probe", "preset": args.preset, "data": str(data_path), "config": dataclasses.asdict(config), "epochs": args.epochs,
         "k_sdf_start": args.k_sdf_start, "seed": args.seed, "records": records,
         "meshes": scores, "wall_seconds": time.perf_counter() - started,
     }

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments import virdo_probe
+from experiments import report, virdo_probe
 from ssd_jax.data import save
 from tests.helpers import make_dataset, make_sphere_scene
 
@@ -51,3 +51,6 @@ def test_the_cli_records_every_object_and_scores_or_fails_each_mesh(tmp_path, ca
     for score in document["meshes"].values():
         assert ("cd" in score) != ("failure" in score)
     assert "wrote" in capsys.readouterr().out
+    assert document["experiment"] == "virdo_probe"
+    # The report lists the probe, and a folder holding only a probe still makes a report.
+    assert "| `probe` | 3000 | 2 | " in report.build_report(tmp_path)
