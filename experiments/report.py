@@ -111,9 +111,7 @@ def probes_table(probes: list[tuple[Path, dict]]) -> str:
                      f"{last['loss/normal']:.2f}", f"{min(slopes):.2f}-{max(slopes):.2f}",
                      f"{min(inside):.2f}-{max(inside):.2f}", meshes,
                      f"{document['wall_seconds']:.0f}"])
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
+    return tables.markdown_table(header, rows)
 
 
 def build_report(results_root: Path, preset: str | None = None) -> str:
