@@ -126,6 +126,7 @@ def mesh_scores(scenes, config: VirdoConfig, params) -> dict:
 
 
 def summary_line(record: dict) -> str:
+    """One printed line per record: weight, normal term and per-object ranges of both numbers."""
     slopes = [o["surface_slope"] for o in record["objects"].values()]
     inside = [o["inside_negative"] for o in record["objects"].values()]
     return (f"epoch {record['epoch']:g}: k_sdf {record['k_sdf']:.3g}, normal term "
