@@ -1,4 +1,4 @@
-"""Shared benchmark tools: timing with warm-up, the machine's matmul reference, JSON and tables.
+"""Shared benchmark tools: timing with warm-up, the machine's matmul reference, flop counts, JSON.
 
 Every benchmark reports its figures next to the same run's jitted float32
 matmul throughput, so ratios (fraction of the machine's best) stay meaningful
@@ -7,16 +7,18 @@ on a noisy or shared machine.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
 import time
-from pathlib import Path
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from ssd_jax import io
+from ssd_jax.io import markdown_table  # noqa: F401  (re-exported for the benchmarks)
 
 
 def time_call(fn: Callable[[], Any], repeats: int = 20, warmup: int = 2) -> dict:
@@ -65,20 +67,24 @@ def machine_info(matmul_size: int = 1024) -> dict:
 
 
 def write_json(payload: dict, path: str | os.PathLike | None) -> None:
-    """Writes ``payload`` as indented JSON to ``path`` (no-op for None)."""
-    if path is None:
-        return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
+    """Writes ``payload`` as indented JSON to ``path``, atomically (no-op for None)."""
+    if path is not None:
+        io.write_json(payload, path, sort_keys=True)
 
 
-def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
-    """A GitHub-flavoured markdown table; floats printed with 4 significant digits."""
+def kernel_macs(layers) -> int:
+    """Multiply-adds per input row of a chain of dense layers (sum of kernel sizes)."""
+    return int(sum(np.prod(layer["kernel"].shape) for layer in layers))
 
-    def cell(value: Any) -> str:
-        return f"{value:.4g}" if isinstance(value, float) else str(value)
 
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
-    return "\n".join(lines)
+def ssd_render_flops(params: dict, num_vertices: int, num_contacts: int) -> int:
+    """Flops (2 per multiply-add) of one SSD shape: F on the contacts, Psi once, OD per vertex."""
+    force = params["force"]
+    per_contact = kernel_macs(force["stn_points"]) + kernel_macs(force["pointnet"])
+    once = (
+        kernel_macs(force["stn_head"]) + 9 * num_contacts  # STN head, then the 3x3 transform
+        + kernel_macs([force["contact_code"], force["force_code"]])
+        + kernel_macs(params["hyper"])
+    )
+    per_vertex = kernel_macs([*params["od"]["hidden"], params["od"]["output"]])
+    return 2 * (per_contact * num_contacts + once + per_vertex * num_vertices)

@@ -1,22 +1,24 @@
-"""The harness every experiment shares: options, data, and split → fit → reconstruct → evaluate → write.
+"""The harness every experiment shares: options, data, and split → fit → reconstruct → score → write.
 
 An experiment module only says which split(s) it builds and how its table
 looks; everything else is here:
 
 * ``add_common_options`` / ``settings_from_args``: the options of DESIGN.md
-  ("Experiments"): ``--method ssd|virdo|all``, ``--preset paper|cpu|smoke``,
+  ("Experiments"): ``--method <name>|all``, ``--preset paper|cpu|smoke``,
   ``--data PATH``, ``--out DIR``, ``--seed``, ``--fresh``.
 * ``ExperimentPreset``: what a preset means to the harness (which simulator
   data is the default, how many forces a split withholds, how many points
   the metric samples). The training budget itself is the method's preset of
   the same name.
-* ``run_split``: for each method, ``fit`` on the split's train scenes (run
-  directory ``<out>/runs/<method>``, reused or resumed unless ``--fresh``),
-  ``reconstruct`` every test scene, evaluate Chamfer x 1e3 per scene, and
-  write ``metrics.json``, ``table.md``, ``figures/`` and ``meshes/``.
+* One function per job: ``fit_method`` (run directory
+  ``<out>/runs/<method>``, reused or resumed unless ``--fresh``),
+  ``reconstruct_scenes``, ``score_method`` (``ssd_jax.scoring``),
+  ``export_meshes``, ``method_entry`` (the metrics.json entry), and
+  ``run_split``, which chains them for every method and writes
+  ``metrics.json``, ``table.md``, ``figures/`` and ``meshes/``.
 
-Methods are looked up by name (``ssd_jax.<name>``) and imported only when
-asked for, so one method runs while the other is absent.
+Methods come from the registry (``ssd_jax.methods``) and are imported only
+when asked for.
 """
 
 from __future__ import annotations
@@ -24,27 +26,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import importlib
 import json
-import math
-import os
 import shutil
 import time
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
-import numpy as np
 from tqdm import tqdm
 
+from ssd_jax import methods, scoring
 from ssd_jax.data import Dataset, Scene, load
-from ssd_jax.evaluate import EVAL_SEED, EVAL_SURFACE_POINTS, chamfer_x1e3
-from ssd_jax.methods import ReconstructionFailure, TrainedModel
+from ssd_jax.io import export_mesh, write_json, write_text
+from ssd_jax.methods import TrainedModel
 
-METHODS = ("ssd", "virdo")
+METHODS = methods.names()
 METHOD_CHOICES = METHODS + ("all",)
-UNITS = "chamfer x 1e3"
 RESULTS_ROOT = Path("results")
-RECONSTRUCT_CHUNK = 16  # scenes per reconstruct call (one progress-bar step)
+PROGRESS_CHUNK = 8  # scenes per reconstruct call: the progress bar's step, not a memory bound
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,8 +59,8 @@ class ExperimentPreset:
 
 
 EXPERIMENT_PRESETS = {
-    "paper": ExperimentPreset("paper", "paper", 5, EVAL_SURFACE_POINTS, 3, 2, 20),
-    "cpu": ExperimentPreset("cpu", "paper", 5, EVAL_SURFACE_POINTS, 3, 2, 20),
+    "paper": ExperimentPreset("paper", "paper", 5, scoring.EVAL_SURFACE_POINTS, 3, 2, 20),
+    "cpu": ExperimentPreset("cpu", "paper", 5, scoring.EVAL_SURFACE_POINTS, 3, 2, 20),
     # The simulator's tiny data has 2 objects x 4 deformations: withhold one force, target object 1.
     "smoke": ExperimentPreset("smoke", "tiny", 1, 500, 2, 1, 3),
 }
@@ -83,7 +81,7 @@ class Settings:
 def add_common_options(parser: argparse.ArgumentParser) -> None:
     """Adds DESIGN.md's common options (and ``--quiet``) to ``parser``."""
     parser.add_argument("--method", choices=METHOD_CHOICES, default="ssd",
-                        help="method to train and evaluate; 'all' = ssd and virdo")
+                        help="method to train and evaluate; 'all' = " + ", ".join(METHODS))
     parser.add_argument("--preset", choices=tuple(EXPERIMENT_PRESETS), default="cpu",
                         help="training budget: 'paper' (published schedule), 'cpu' (default, "
                              "minutes on a CPU), 'smoke' (seconds, tiny data, for tests)")
@@ -127,22 +125,6 @@ def method_names(choice: str) -> tuple[str, ...]:
     return (choice,)
 
 
-def load_method(name: str):
-    """The method package ``ssd_jax.<name>`` (exporting ``fit`` and ``reconstruct``)."""
-    if name not in METHODS:
-        raise ValueError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
-    try:
-        module = importlib.import_module(f"ssd_jax.{name}")
-    except ModuleNotFoundError as error:
-        if error.name is not None and error.name.startswith(f"ssd_jax.{name}"):
-            raise SystemExit(f"method '{name}': package ssd_jax.{name} is not available") from None
-        raise
-    for function in ("fit", "reconstruct"):
-        if not callable(getattr(module, function, None)):
-            raise SystemExit(f"method '{name}': ssd_jax.{name} does not export {function}()")
-    return module
-
-
 def default_data_path(preset: ExperimentPreset) -> Path:
     """The simulator's cached dataset for the preset, generated on first use."""
     from ssd_jax import sim
@@ -169,131 +151,123 @@ def scene_name(object_id: int, deform_id: int | None) -> str:
     return f"obj{object_id}_nominal" if deform_id is None else f"obj{object_id}_def{deform_id}"
 
 
-def summarise(cds: Sequence[float]) -> tuple[float | None, float | None]:
-    """(mean, population std) of the per-scene distances; (None, None) if there are none."""
-    if len(cds) == 0:
-        return None, None
-    values = np.asarray(cds, dtype=np.float64)
-    return float(values.mean()), float(values.std())
-
-
-def group_summary(per_scene: list[dict], failures: list[dict], keep: Callable[[dict], bool]) -> dict:
-    """cd_mean, cd_std and counts over the scenes (and failures) that ``keep`` selects."""
-    chosen = [entry for entry in per_scene if keep(entry)]
-    failed = [entry for entry in failures if keep(entry)]
-    mean, std = summarise([entry["cd"] for entry in chosen])
-    return {"cd_mean": mean, "cd_std": std, "num_scenes": len(chosen) + len(failed),
-            "num_failures": len(failed)}
-
-
-SCENE_GROUPS = {
-    "nominal": lambda entry: entry["deform_id"] is None,
-    "deformed": lambda entry: entry["deform_id"] is not None,
-}
-
-
 def now_iso() -> str:
     """The current UTC time, ISO 8601, to the second."""
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
-def write_json(document: dict, path: Path) -> None:
-    """Writes ``document`` as indented JSON, atomically (temporary file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
-    os.replace(temporary, path)
+def fit_method(module, split, settings: Settings, run_dir: Path) -> tuple[TrainedModel, float]:
+    """(trained model, wall seconds): ``fit`` on the split's train scenes into ``run_dir``."""
+    started = time.perf_counter()
+    model = module.fit(split.train, run_dir, preset=settings.preset.name, seed=settings.seed,
+                       fresh=settings.fresh, progress=settings.progress)
+    return model, time.perf_counter() - started
 
 
-def evaluate_scene(mesh, scene: Scene, num_points: int) -> float | ReconstructionFailure:
-    """Chamfer x 1e3 of one reconstruction (sampling seed EVAL_SEED), or a failure if unmeasurable."""
-    if len(mesh.faces) == 0 or not mesh.area > 0.0:
-        return ReconstructionFailure(scene.object_id, scene.deform_id, "empty mesh (no surface area)")
-    cd = float(chamfer_x1e3(mesh, scene, num_points=num_points, seed=EVAL_SEED))
-    if not math.isfinite(cd):
-        return ReconstructionFailure(scene.object_id, scene.deform_id,
-                                     f"non-finite Chamfer distance ({cd})")
-    return cd
-
-
-def reconstruct_all(module, model: TrainedModel, scenes: Sequence[Scene], progress: bool) -> list:
-    """``module.reconstruct`` over every scene, in chunks so a progress bar can follow."""
+def reconstruct_scenes(module, model: TrainedModel, scenes: Sequence[Scene],
+                       progress: bool) -> tuple[list, float]:
+    """(one result per scene, wall seconds): ``module.reconstruct`` in chunks a progress bar follows."""
+    started = time.perf_counter()
     outputs: list = []
     with tqdm(total=len(scenes), desc=f"reconstruct {model.method}", unit="scene",
               disable=not progress) as bar:
-        for start in range(0, len(scenes), RECONSTRUCT_CHUNK):
-            chunk = list(scenes[start:start + RECONSTRUCT_CHUNK])
+        for start in range(0, len(scenes), PROGRESS_CHUNK):
+            chunk = list(scenes[start:start + PROGRESS_CHUNK])
             result = list(module.reconstruct(model, chunk))
             if len(result) != len(chunk):
                 raise RuntimeError(f"{model.method}.reconstruct returned {len(result)} results "
                                    f"for {len(chunk)} scenes")
             outputs.extend(result)
             bar.update(len(chunk))
-    return outputs
+    return outputs, time.perf_counter() - started
 
 
-@dataclasses.dataclass
-class MethodRun:
-    """One method's outcome on one split: its metrics entry and its meshes by scene key."""
-
-    metrics: dict
-    meshes: dict  # (object_id, deform_id) -> trimesh.Trimesh, successful scenes only
-
-
-def run_method(name: str, split, settings: Settings, out_dir: Path,
-               groups: Iterable[str] = ()) -> MethodRun:
-    """Fits, reconstructs, evaluates and exports one method; returns its ``metrics.json`` entry."""
-    module = load_method(name)
-    run_dir = out_dir / "runs" / name
+def score_method(name: str, scenes: Sequence[Scene], outputs: Sequence, settings: Settings
+                 ) -> tuple[list[dict], list[dict], dict, float]:
+    """(per_scene, failures, reconstructions by scene key, wall seconds) of one method's outputs."""
     started = time.perf_counter()
-    model = module.fit(split.train, run_dir, preset=settings.preset.name, seed=settings.seed,
-                       fresh=settings.fresh, progress=settings.progress)
-    fit_wall = time.perf_counter() - started
+    scored = {}
+    bar = tqdm(total=len(scenes), desc=f"score {name}", unit="scene", disable=not settings.progress)
 
-    test_scenes = list(split.test.scenes)
-    started = time.perf_counter()
-    outputs = reconstruct_all(module, model, test_scenes, settings.progress)
-    reconstruct_wall = time.perf_counter() - started
+    def keep(scene, reconstruction, entry):
+        scored[scene.key] = reconstruction
+        bar.update(1)
 
-    started = time.perf_counter()
-    per_scene, failures, meshes = [], [], {}
+    with bar:
+        per_scene, failures = scoring.score_all(outputs, scenes, settings.preset.eval_points,
+                                                scoring.EVAL_SEED, on_scored=keep)
+    return per_scene, failures, scored, time.perf_counter() - started
+
+
+def export_meshes(name: str, per_scene: list[dict], reconstructions: dict, out_dir: Path) -> list[dict]:
+    """Writes each scored reconstruction as ``meshes/<method>/<scene>.ply``; returns ``per_scene``
+    with each entry's ``mesh`` path (relative to ``out_dir``) and ``watertight`` flag."""
     mesh_dir = out_dir / "meshes" / name
     shutil.rmtree(mesh_dir, ignore_errors=True)  # no stale meshes of an earlier run
     mesh_dir.mkdir(parents=True)
-    for scene, output in tqdm(list(zip(test_scenes, outputs)), desc=f"evaluate {name}",
-                              unit="scene", disable=not settings.progress):
-        key = {"object_id": scene.object_id, "deform_id": scene.deform_id}
-        result = output if isinstance(output, ReconstructionFailure) else evaluate_scene(
-            output, scene, settings.preset.eval_points)
-        if isinstance(result, ReconstructionFailure):
-            failures.append({**key, "reason": result.reason})
-            continue
-        mesh_path = mesh_dir / f"{scene_name(*scene.key)}.ply"
-        output.export(mesh_path)
-        per_scene.append({**key, "cd": result, "watertight": bool(output.is_watertight),
-                          "mesh": str(mesh_path.relative_to(out_dir))})
-        meshes[scene.key] = output
-    evaluate_wall = time.perf_counter() - started
+    exported = []
+    for entry in per_scene:
+        key = (entry["object_id"], entry["deform_id"])
+        reconstruction = reconstructions[key]
+        path = export_mesh(_exportable(reconstruction), mesh_dir / f"{scene_name(*key)}.ply")
+        watertight = bool(getattr(reconstruction, "is_watertight", False))
+        exported.append({**entry, "watertight": watertight, "mesh": str(path.relative_to(out_dir))})
+    return exported
 
-    mean, std = summarise([entry["cd"] for entry in per_scene])
-    metrics = {
-        "cd_mean": mean,
-        "cd_std": std,
+
+def _exportable(reconstruction):
+    """A trimesh object for a reconstruction: the mesh itself, or a point cloud of SurfacePoints."""
+    if isinstance(reconstruction, methods.SurfacePoints):
+        import trimesh
+
+        return trimesh.PointCloud(reconstruction.points)
+    return reconstruction
+
+
+def method_entry(model: TrainedModel, per_scene: list[dict], failures: list[dict],
+                 num_test_scenes: int, settings: Settings, run_dir: Path, out_dir: Path,
+                 wall_seconds: dict, groups: Iterable[str] = ()) -> dict:
+    """A method's entry of metrics.json: the summary of its scenes, their list, its facts."""
+    entry = {
+        **scoring.summary(per_scene, failures),
         "per_scene": per_scene,
         "failures": failures,
-        "num_failures": len(failures),
-        "num_test_scenes": len(test_scenes),
+        "num_test_scenes": num_test_scenes,
         "params": int(model.num_params),
         "train_seconds": float(model.train_seconds),
         "epochs": int(model.epochs),
         "preset": settings.preset.name,
         "run_dir": str(run_dir.relative_to(out_dir)),  # relative to the metrics.json folder
-        "wall_seconds": {"fit": fit_wall, "reconstruct": reconstruct_wall,
-                         "evaluate": evaluate_wall},
+        "wall_seconds": wall_seconds,
     }
     for group in groups:
-        metrics[group] = group_summary(per_scene, failures, SCENE_GROUPS[group])
-    return MethodRun(metrics, meshes)
+        entry[group] = scoring.group_summary(per_scene, failures, scoring.SCENE_GROUPS[group])
+    return entry
+
+
+@dataclasses.dataclass
+class MethodRun:
+    """One method's outcome on one split: its metrics entry and its reconstructions by scene key."""
+
+    metrics: dict
+    meshes: dict  # (object_id, deform_id) -> mesh (or SurfacePoints), successful scenes only
+
+
+def run_method(name: str, split, settings: Settings, out_dir: Path,
+               groups: Iterable[str] = ()) -> MethodRun:
+    """fit → reconstruct → score → export → entry, for one method."""
+    module = methods.get(name)
+    run_dir = out_dir / "runs" / name
+    model, fit_wall = fit_method(module, split, settings, run_dir)
+    test_scenes = list(split.test.scenes)
+    outputs, reconstruct_wall = reconstruct_scenes(module, model, test_scenes, settings.progress)
+    per_scene, failures, reconstructions, score_wall = score_method(name, test_scenes, outputs,
+                                                                    settings)
+    per_scene = export_meshes(name, per_scene, reconstructions, out_dir)
+    wall = {"fit": fit_wall, "reconstruct": reconstruct_wall, "evaluate": score_wall}
+    entry = method_entry(model, per_scene, failures, len(test_scenes), settings, run_dir,
+                         out_dir, wall, groups)
+    return MethodRun(entry, reconstructions)
 
 
 def kept_methods(out_dir: Path, identity: dict, rerun: Sequence[str]) -> dict:
@@ -356,10 +330,10 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
                                              settings.preset.figure_scenes)
     document = {
         **identity,
-        "units": UNITS,
+        "units": scoring.UNITS,
         "methods": metrics,
-        "eval": {"num_points": settings.preset.eval_points, "seed": EVAL_SEED,
-                 "std": "population (ddof=0) over successful test scenes"},
+        "eval": {"num_points": settings.preset.eval_points, "seed": scoring.EVAL_SEED,
+                 "std": scoring.STD_NOTE, "fscore_taus": list(scoring.FSCORE_TAUS)},
         "num_train_scenes": len(split.train.scenes),
         "num_test_scenes": len(scenes),
         "figures": [str(path.relative_to(out_dir)) for path in figure_paths],
@@ -368,7 +342,7 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
         "wall_seconds": time.perf_counter() - started,
     }
     write_json(document, out_dir / "metrics.json")
-    (out_dir / "table.md").write_text(render_table(document))
+    write_text(render_table(document), out_dir / "table.md")
     return document
 
 

@@ -13,7 +13,7 @@ reconstructed once to compile, then ``--repeats`` more times; each timing
 ends after ``jax.block_until_ready`` on the result (a mesh of host arrays),
 and the median is reported, seconds per reconstruction.
 
-    python -m experiments.efficiency [--method ssd|virdo|all] [--preset paper|cpu|smoke]
+    python -m experiments.efficiency [--method ssd|virdo|nearest|all] [--preset paper|cpu|smoke]
                                      [--results DIR] [--repeats N] [--out DIR] ...
 
 Writes ``results/efficiency/`` by default: ``metrics.json`` and ``table.md``.
@@ -30,6 +30,8 @@ from pathlib import Path
 import jax
 
 from experiments import common, tables
+from ssd_jax import methods
+from ssd_jax.io import write_json, write_text
 from ssd_jax.methods import ReconstructionFailure
 
 EXPERIMENT = "efficiency"
@@ -90,7 +92,7 @@ def time_reconstruction(module, model, scene, repeats: int) -> tuple[list[float]
 def measure_method(method: str, run: dict | None, settings: common.Settings, out_dir: Path,
                    repeats: int) -> dict:
     """Table IV entry of one method: parameters and training time of its run, rendering now."""
-    module = common.load_method(method)
+    module = methods.get(method)
     if run is None:
         data_path = settings.data_path or common.default_data_path(settings.preset)
         split_name, options, seed = "known", {}, settings.seed
@@ -181,8 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
         "finished": common.now_iso(),
         "wall_seconds": time.perf_counter() - started,
     }
-    common.write_json(document, out_dir / "metrics.json")
-    (out_dir / "table.md").write_text(render_table(document))
+    write_json(document, out_dir / "metrics.json")
+    write_text(render_table(document), out_dir / "table.md")
     for method, entry in methods.items():
         print(f"{method}: {entry['params']:,} parameters, training {entry['train_hours']:.3f} h, "
               f"rendering {entry['render_seconds']:.4g} s (median of {repeats})")

@@ -19,6 +19,7 @@ import json
 from pathlib import Path
 
 from experiments import paper_numbers, tables
+from ssd_jax.io import markdown_table
 from experiments.common import EXPERIMENT_PRESETS, RESULTS_ROOT
 
 REPORT_NAME = "REPORT.md"
@@ -111,7 +112,7 @@ def probes_table(probes: list[tuple[Path, dict]]) -> str:
                      f"{last['loss/normal']:.2f}", f"{min(slopes):.2f}-{max(slopes):.2f}",
                      f"{min(inside):.2f}-{max(inside):.2f}", meshes,
                      f"{document['wall_seconds']:.0f}"])
-    return tables.markdown_table(header, rows)
+    return markdown_table(header, rows)
 
 
 def build_report(results_root: Path, preset: str | None = None) -> str:
@@ -216,7 +217,7 @@ def runs_table(found: list[tuple[Path, dict]]) -> str:
                          f"{entry['num_failures']}/{entry['num_test_scenes']}",
                          str(entry["epochs"]), f"{entry['train_seconds']:.1f}",
                          f"{document['wall_seconds']:.1f}"])
-    return tables.markdown_table(header, rows)
+    return markdown_table(header, rows)
 
 
 def main(argv: list[str] | None = None) -> Path:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 
 from experiments import common, tables
+from ssd_jax import scoring
 
 EXPERIMENT = "shape_recon"
 SPLIT = "known"
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> dict:
     split = common.make_split(SPLIT, common.load_dataset(settings.data_path))
     out_dir = args.out or common.default_out(EXPERIMENT, SPLIT)
     document = common.run_split(EXPERIMENT, SPLIT, split, settings, out_dir, options={},
-                                render_table=render_table, groups=tuple(common.SCENE_GROUPS))
+                                render_table=render_table, groups=tuple(scoring.SCENE_GROUPS))
     common.print_summary(document, out_dir)
     return document
 

@@ -9,6 +9,7 @@ Rows follow the paper: VIRDO first, then SSD.
 from __future__ import annotations
 
 from experiments import paper_numbers
+from ssd_jax.io import markdown_table
 
 ROW_ORDER = ("virdo", "ssd")
 NOT_RUN = "not run"
@@ -33,12 +34,6 @@ def fmt_ours(entry: dict | None) -> str:
     mean, std, failed = entry["cd_mean"], entry["cd_std"], entry["num_failures"]
     cell = "—" if mean is None else f"{fmt_number(mean)} ± {fmt_number(std)}"
     return cell if failed == 0 else f"{cell} ({failed} failed)"
-
-
-def markdown_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
 
 
 def _method_entry(document: dict | None, method: str) -> dict | None:

@@ -1,15 +1,18 @@
-"""Command line of SSD: train on a split, render a shape under a force, evaluate a run.
+"""Command line of every registered method: train on a split, render a shape, evaluate a run.
 
-    python -m ssd_jax train --data PATH --split NAME --out RUN [--preset cpu] [--option k=v ...]
+    python -m ssd_jax train --method ssd|virdo --data PATH --split NAME --out RUN
+                            [--preset cpu] [--option k=v ...] [--seed N] [--fresh]
     python -m ssd_jax render --run RUN --object I --force FX,FY,FZ [--contact FILE] --out mesh.ply
     python -m ssd_jax evaluate --run RUN [--points N]
 
-``train`` records the data path and split in ``RUN/cli.json`` so that
-``evaluate`` scores the split's test scenes (Chamfer x 1e3, nominal and
-deformed apart) and writes ``RUN/metrics.json``. Without ``--data`` the
-simulator's ``paper`` dataset is used (generated and cached on first use).
-``--contact`` is a ``.npy`` (C, 3) array or a text file of C rows "x y z" in
-the normalised frame; without it the object's nominal contact patch is used.
+``train`` records the method, data path, split and its options in
+``RUN/cli.json``; ``render`` and ``evaluate`` read the method from there.
+``evaluate`` scores the split's test scenes (``ssd_jax.scoring``: Chamfer x
+1e3, F-score, normal consistency; nominal and deformed apart) and writes
+``RUN/metrics.json``. Without ``--data`` the simulator's ``paper`` dataset is
+used (generated and cached on first use). ``--contact`` is a ``.npy`` (C, 3)
+array or a text file of C rows "x y z" in the normalised frame; without it
+the object's nominal contact is used.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax.evaluate import EVAL_SURFACE_POINTS
-from ssd_jax.ssd.config import PRESETS
+from ssd_jax import methods, scoring
+from ssd_jax.io import export_mesh, write_json
 
 CLI_FILE = "cli.json"
 
@@ -68,90 +71,103 @@ def _dataset(data: str | None):
     return load(data), str(Path(data).resolve())
 
 
+def _recorded(run_dir: Path) -> dict:
+    """The run's ``cli.json``: method, data, split, options."""
+    cli_path = run_dir / CLI_FILE
+    if not cli_path.exists():
+        raise SystemExit(f"{cli_path}: missing; was {run_dir} trained with 'python -m ssd_jax train'?")
+    return json.loads(cli_path.read_text())
+
+
 def command_train(args: argparse.Namespace) -> None:
-    from ssd_jax import ssd
     from ssd_jax.data import splits
 
+    method = methods.get(args.method)
+    if args.preset not in method.PRESETS:
+        raise SystemExit(f"--preset {args.preset!r}: method {args.method} has presets "
+                         f"{', '.join(method.PRESETS)}")
     dataset, data_path = _dataset(args.data)
     options = dict(args.option)
     split = splits.make(args.split, dataset, **options)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CLI_FILE).write_text(json.dumps(
-        {"data": data_path, "split": args.split, "options": options}, indent=2) + "\n")
-    model = ssd.fit(split.train, out, preset=args.preset, seed=args.seed, fresh=args.fresh)
-    print(f"trained {model.epochs} epochs on {len(split.train)} scenes in {model.train_seconds:.1f} s "
-          f"({model.num_params:,} parameters); run: {out}")
+    write_json({"method": args.method, "data": data_path, "split": args.split, "options": options},
+               out / CLI_FILE)
+    model = method.fit(split.train, out, preset=args.preset, seed=args.seed, fresh=args.fresh)
+    print(f"trained {args.method}: {model.epochs} epochs on {len(split.train)} scenes in "
+          f"{model.train_seconds:.1f} s ({model.num_params:,} parameters); run: {out}")
 
 
 def command_render(args: argparse.Namespace) -> None:
-    from ssd_jax import render
-    from ssd_jax.ssd import render_shapes
-    from ssd_jax.ssd.train import load_run
-
-    run = load_run(args.run)
-    if not 0 <= args.object < run.num_objects:
-        raise SystemExit(f"--object {args.object}: the run has codes for objects 0..{run.num_objects - 1}")
-    if args.contact is not None:
-        contact = _load_contact(Path(args.contact))
-    elif args.object in run.trivial_contacts:
-        contact = run.trivial_contacts[args.object]
-    else:
-        raise SystemExit(f"object {args.object} has no nominal contact patch in the run; pass --contact")
-    render_shapes(run.params, run.config, [args.object], [contact], [args.force])  # compile
+    run_dir = Path(args.run)
+    method = methods.get(_recorded(run_dir)["method"])
+    model = method.load(run_dir)
+    contact = None if args.contact is None else _load_contact(Path(args.contact))
+    method.render(model, args.object, contact, args.force)  # compile
     start = time.perf_counter()
-    vertices = render_shapes(run.params, run.config, [args.object], [contact], [args.force])[0]
+    mesh = method.render(model, args.object, contact, args.force)
     milliseconds = 1e3 * (time.perf_counter() - start)
-    template = render.cylinder_template(
-        run.config.template_vertices, run.config.template_radius, run.config.template_height
-    )
-    mesh = render.to_mesh(vertices, template)
-    path = render.export_ply(mesh, args.out)
+    if isinstance(mesh, methods.ReconstructionFailure):
+        raise SystemExit(f"no mesh for object {args.object}: {mesh.reason}")
+    path = export_mesh(mesh, args.out)
     print(f"{path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight "
           f"{mesh.is_watertight}, rendered in {milliseconds:.1f} ms")
 
 
 def command_evaluate(args: argparse.Namespace) -> None:
-    from ssd_jax import evaluate, ssd
     from ssd_jax.data import splits
-    from ssd_jax.ssd.train import load_run
 
     run_dir = Path(args.run)
-    cli_path = run_dir / CLI_FILE
-    if not cli_path.exists():
-        raise SystemExit(f"{cli_path}: missing; was {run_dir} trained with 'python -m ssd_jax train'?")
-    recorded = json.loads(cli_path.read_text())
+    recorded = _recorded(run_dir)
+    method = methods.get(recorded["method"])
     dataset, _ = _dataset(recorded["data"])
     split = splits.make(recorded["split"], dataset, **recorded["options"])
-    model = ssd._trained_model(load_run(run_dir))
-    metrics = evaluate.evaluate_run(model, ssd.reconstruct, split.test.scenes, num_points=args.points)
-    metrics = {"method": "ssd", "split": recorded["split"], "data": recorded["data"], **metrics}
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    for group in ("nominal", "deformed"):
+    model = method.load(run_dir)
+    scenes = list(split.test.scenes)
+    per_scene, failures = scoring.score_all(method.reconstruct(model, scenes), scenes, args.points)
+    metrics = {
+        "method": recorded["method"], "split": recorded["split"], "data": recorded["data"],
+        "units": scoring.UNITS, "eval_points": args.points, "eval_seed": scoring.EVAL_SEED,
+        **scoring.summary(per_scene, failures), "per_scene": per_scene, "failures": failures,
+        **{group: scoring.group_summary(per_scene, failures, keep)
+           for group, keep in scoring.SCENE_GROUPS.items()},
+        "params": model.num_params, "train_seconds": model.train_seconds, "epochs": model.epochs,
+    }
+    write_json(metrics, run_dir / "metrics.json")
+    for group in scoring.SCENE_GROUPS:
         entry = metrics[group]
-        if entry["count"]:
-            print(f"{group:9s} {entry['cd_mean']:.4f} +- {entry['cd_std']:.4f} ({entry['count']} scenes)")
-    print(f"all       {metrics['cd_mean']:.4f} +- {metrics['cd_std']:.4f} ({metrics['units']}, "
-          f"{args.points} points per mesh); failures: {len(metrics['failures'])}; "
-          f"written {run_dir / 'metrics.json'}")
+        if entry["cd_mean"] is not None:
+            print(f"{group:9s} {entry['cd_mean']:.4f} +- {entry['cd_std']:.4f} "
+                  f"({entry['num_scenes']} scenes)")
+    cd = "no scene scored" if metrics["cd_mean"] is None else (
+        f"{metrics['cd_mean']:.4f} +- {metrics['cd_std']:.4f}")
+    print(f"all       {cd} ({metrics['units']}, {args.points} points per mesh); failures: "
+          f"{len(failures)}; written {run_dir / 'metrics.json'}")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m ssd_jax", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
 
-    train = commands.add_parser("train", help="train SSD on a split of a dataset")
+    train = commands.add_parser("train", help="train a method on a split of a dataset")
+    train.add_argument("--method", default="ssd", choices=methods.names())
     train.add_argument("--data", help="dataset .npz or VIRDO pickle (default: simulated 'paper')")
     train.add_argument("--split", default="known", help="split name (ssd_jax.data.splits)")
     train.add_argument("--option", action="append", type=_parse_option, default=[],
                        metavar="KEY=VALUE", help="split option, e.g. target=2 or k=3")
     train.add_argument("--out", required=True, help="run directory")
-    train.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    train.add_argument("--preset", default="cpu", help="training budget: paper, cpu or smoke")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--fresh", action="store_true", help="discard a run found in --out")
     train.set_defaults(handler=command_train)
 
-    render = commands.add_parser("render", help="render a watertight mesh of an object under a force")
+    render = commands.add_parser("render", help="render a mesh of an object under a force")
     render.add_argument("--run", required=True)
     render.add_argument("--object", type=int, required=True)
     render.add_argument("--force", type=_parse_force, required=True, metavar="FX,FY,FZ")
@@ -159,9 +175,10 @@ def main(argv: list[str] | None = None) -> None:
     render.add_argument("--out", required=True, help="output .ply")
     render.set_defaults(handler=command_render)
 
-    evaluate = commands.add_parser("evaluate", help="Chamfer x 1e3 of a run on its split's test scenes")
+    evaluate = commands.add_parser("evaluate", help="score a run on its split's test scenes")
     evaluate.add_argument("--run", required=True)
-    evaluate.add_argument("--points", type=int, default=EVAL_SURFACE_POINTS, help="points sampled per mesh")
+    evaluate.add_argument("--points", type=_positive, default=scoring.EVAL_SURFACE_POINTS,
+                          help="points sampled per mesh")
     evaluate.set_defaults(handler=command_evaluate)
 
     args = parser.parse_args(argv)

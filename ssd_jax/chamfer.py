@@ -133,12 +133,27 @@ def chamfer_distance(
     return 0.5 * (forward + backward)
 
 
-def chamfer_distance_kdtree(a: np.ndarray, b: np.ndarray) -> float:
-    """``chamfer_distance(a, b)`` for (n, 3) and (m, 3) host arrays, by k-d tree search in float64."""
+def nearest_distances_kdtree(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact nearest-neighbour distances both ways, by k-d tree in float64.
+
+    Returns (forward (n,): from each point of a to b, backward (m,): from each
+    point of b to a), unsquared; and raises ValueError unless both clouds are
+    non-empty (n, 3) arrays.
+    """
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != 3 or b.shape[1] != 3 or not len(a) or not len(b):
-        raise ValueError(f"chamfer_distance_kdtree needs two non-empty (n, 3) clouds, got {a.shape} and {b.shape}")
+        raise ValueError(f"nearest-neighbour search needs two non-empty (n, 3) clouds, got {a.shape} and {b.shape}")
     forward, _ = cKDTree(b).query(a)
     backward, _ = cKDTree(a).query(b)
+    return forward, backward
+
+
+def chamfer_from_distances(forward: np.ndarray, backward: np.ndarray) -> float:
+    """The Chamfer distance from ``nearest_distances_kdtree``'s two arrays."""
     return 0.5 * (float(np.mean(forward**2)) + float(np.mean(backward**2)))
+
+
+def chamfer_distance_kdtree(a: np.ndarray, b: np.ndarray) -> float:
+    """``chamfer_distance(a, b)`` for (n, 3) and (m, 3) host arrays, by k-d tree search in float64."""
+    return chamfer_from_distances(*nearest_distances_kdtree(a, b))

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax.data.atomic import write_atomically
+from ssd_jax.io import write_atomically
 from ssd_jax.data.scene import ARRAY_FIELDS, DataError, Dataset, Scene
 
 FORMAT_VERSION = 1

@@ -55,7 +55,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from ssd_jax.data.atomic import write_atomically
+from ssd_jax.io import write_atomically
 from ssd_jax.data.scene import DataError, Dataset, Scene, scene_label
 
 SPLITS = ("train", "test")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax.data import save
-from ssd_jax.evaluate import nominal_shape_x1e3
+from ssd_jax.scoring import nominal_shape_x1e3
 from ssd_jax.sim.dataset import PRESETS, simulate
 
 SUFFIXES = {"npz": (".npz",), "virdo": (".pickle", ".pkl")}

@@ -1,10 +1,10 @@
 """SSD configuration: one flat dataclass with the paper's values as defaults, and presets.
 
-Presets (``preset(name)``):
-  paper  the published schedule (500 epochs, the paper's loss weights and
-         learning rates) with per-step point subsampling sized for a 2-core CPU
-  cpu    the default: the same model and loss, fewer epochs, so that one
-         split trains in a few minutes on a 2-core CPU
+Presets (``preset(name, **overrides)``):
+  paper  the published schedule: 500 epochs, the paper's loss weights and
+         learning rates; each step draws a fixed number of query, template and
+         surface points per scene (the paper does not say how many it uses)
+  cpu    the default: the same model and loss, 150 epochs
   smoke  a tiny model for tests: seconds on tiny data
 """
 
@@ -12,16 +12,18 @@ from __future__ import annotations
 
 import dataclasses
 
+from ssd_jax.layers import ForceEncoderWidths
+
 
 @dataclasses.dataclass(frozen=True)
 class SSDConfig:
     """Model, loss and training settings of SSD; saved as JSON beside every run."""
 
     # --- model (the paper, Sec. IV-B; force encoder as VIRDO) ---
-    object_code_dim: int = 6  # l: size of each object code alpha
+    object_code_size: int = 6  # l: size of each object code alpha
     object_code_init_std: float = 0.1  # alpha ~ N(0, std^2) at init
-    force_code_dim: int = 12  # d: size of the force code z
-    contact_code_dim: int = 4  # PointNet contact code, joined with the 3-d force
+    force_code_size: int = 12  # d: size of the force code z
+    contact_code_size: int = 4  # PointNet contact code, joined with the 3-d force
     stn_point_widths: tuple[int, ...] = (64, 128, 1024)  # STN3d per-point layers (max-pooled)
     stn_head_widths: tuple[int, ...] = (512, 256)  # STN3d layers from the pooled feature to 3x3
     pointnet_widths: tuple[int, ...] = (64, 128, 64)  # PointNet per-point layers (mean-pooled)
@@ -50,6 +52,41 @@ class SSDConfig:
     checkpoint_every: int = 500  # optimiser steps between checkpoints
     log_every: int = 25  # optimiser steps between JSONL log lines
     seed: int = 0  # parameters, batches, point draws and nominal contact patches
+
+    def __post_init__(self):
+        sizes = {
+            "object_code_size": self.object_code_size, "force_code_size": self.force_code_size,
+            "contact_code_size": self.contact_code_size, "od_width": self.od_width,
+            "od_depth": self.od_depth, "max_contact_points": self.max_contact_points,
+            "template_vertices": self.template_vertices, "batch_size": self.batch_size,
+            "query_points": self.query_points, "template_points": self.template_points,
+            "surface_points": self.surface_points, "checkpoint_every": self.checkpoint_every,
+            "log_every": self.log_every,
+        }
+        for name, value in sizes.items():
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"SSDConfig.{name} must be a positive integer, got {value!r}")
+        widths = {"stn_point_widths": self.stn_point_widths, "stn_head_widths": self.stn_head_widths,
+                  "pointnet_widths": self.pointnet_widths, "hyper_widths": self.hyper_widths}
+        for name, value in widths.items():
+            if len(value) == 0 or any(not isinstance(w, int) or w < 1 for w in value):
+                raise ValueError(f"SSDConfig.{name} must be positive integers, got {value!r}")
+        positive = {"template_radius": self.template_radius, "template_height": self.template_height,
+                    "lr_object_codes": self.lr_object_codes, "lr_networks": self.lr_networks,
+                    "object_code_init_std": self.object_code_init_std}
+        for name, value in positive.items():
+            if not value > 0:
+                raise ValueError(f"SSDConfig.{name} must be > 0, got {value!r}")
+        if self.epochs < 0 or self.trivial_contact_points < 0:
+            raise ValueError("SSDConfig: epochs and trivial_contact_points must be >= 0")
+        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
+            raise ValueError(f"SSDConfig.seed must be an integer in [0, 2^32), got {self.seed!r}")
+
+    @property
+    def force_widths(self) -> ForceEncoderWidths:
+        """The force encoder's widths (``ssd_jax.layers``)."""
+        return ForceEncoderWidths(self.stn_point_widths, self.stn_head_widths, self.pointnet_widths,
+                                  self.contact_code_size, self.force_code_size)
 
 
 PRESETS = {

@@ -21,14 +21,9 @@ import jax
 import jax.numpy as jnp
 
 from ssd_jax.chamfer import chamfer_distance
+from ssd_jax.data.packing import draw_with_replacement
 from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig
-
-
-def _draw_index(key: jax.Array, count: jax.Array, num: int) -> jax.Array:
-    """(num,) int32 indices drawn uniformly, with replacement, from range(count)."""
-    index = jnp.floor(jax.random.uniform(key, (num,)) * count).astype(jnp.int32)
-    return jnp.minimum(index, count - 1)
 
 
 def scene_terms(params, config: SSDConfig, scene: dict, template: jax.Array, key: jax.Array) -> dict:
@@ -44,10 +39,10 @@ def scene_terms(params, config: SSDConfig, scene: dict, template: jax.Array, key
       key: PRNG key for the point draws.
     """
     query_key, template_key, surface_key = jax.random.split(key, 3)
-    index = _draw_index(query_key, scene["num_points"], config.query_points)
+    index = draw_with_replacement(query_key, scene["num_points"], config.query_points)
     query, target = scene["points"][index], scene["closest"][index]
-    vertices = template[_draw_index(template_key, template.shape[0], config.template_points)]
-    surface = scene["surface"][_draw_index(surface_key, scene["num_surface"], config.surface_points)]
+    vertices = template[draw_with_replacement(template_key, template.shape[0], config.template_points)]
+    surface = scene["surface"][draw_with_replacement(surface_key, scene["num_surface"], config.surface_points)]
     z = model.force_code(params, scene["contact"], scene["contact_mask"], scene["force"])
     theta = model.modulation(params, scene["object_id"], z)
     displacement = model.apply_od(params, theta, jnp.concatenate([query, vertices]))

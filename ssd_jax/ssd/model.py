@@ -5,12 +5,9 @@
               'hyper': hyper-network Psi,
               'od':    main network OD}
 
-Force encoder F (VIRDO's): contact points (C, 3) -> STN3d (per-point
-3->64->128->1024, masked max-pool, 1024->512->256->9, + identity) gives a 3x3
-transform; transformed points -> per-point 3->64->128->64, masked mean-pool
--> 64->4 contact code (ReLU); [contact code, force] (7) -> z (12).
-Contact sets are padded to a common size with a boolean mask; padded points
-never enter a pool, so padding does not change the code.
+Force encoder F: VIRDO's, from ``ssd_jax.layers`` (STN3d + PointNet over the
+padded, masked contact points; the contact code joined with the reaction
+force gives z), with the widths of the config.
 
 Hyper-network Psi: [alpha, z] (18) -> 128 -> 128 -> theta, where theta holds
 one FiLM scale gamma and shift beta per hidden unit of every hidden layer of
@@ -30,39 +27,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from ssd_jax import layers
 from ssd_jax.ssd.config import SSDConfig
 
 Params = dict
-
-
-def _dense_init(key: jax.Array, fan_in: int, fan_out: int, scale: float = 1.0) -> dict:
-    """Uniform(+-scale/sqrt(fan_in)) kernel (fan_in, fan_out) and bias (fan_out,), as torch's Linear."""
-    kernel_key, bias_key = jax.random.split(key)
-    bound = scale / np.sqrt(fan_in)
-    return {
-        "kernel": jax.random.uniform(kernel_key, (fan_in, fan_out), jnp.float32, -bound, bound),
-        "bias": jax.random.uniform(bias_key, (fan_out,), jnp.float32, -bound, bound),
-    }
-
-
-def _he_init(key: jax.Array, fan_in: int, fan_out: int) -> dict:
-    """He-normal kernel and zero bias, for ReLU layers of OD."""
-    std = np.sqrt(2.0 / fan_in)
-    return {
-        "kernel": std * jax.random.normal(key, (fan_in, fan_out), jnp.float32),
-        "bias": jnp.zeros((fan_out,), jnp.float32),
-    }
-
-
-def _dense(layer: dict, x: jax.Array) -> jax.Array:
-    return x @ layer["kernel"] + layer["bias"]
-
-
-def _mlp_init(key: jax.Array, widths: list[int]) -> list[dict]:
-    keys = jax.random.split(key, len(widths) - 1)
-    return [_dense_init(k, a, b) for k, a, b in zip(keys, widths[:-1], widths[1:])]
+PARTS = ("alpha", "force", "hyper", "od")
 
 
 def theta_size(config: SSDConfig) -> int:
@@ -75,48 +45,27 @@ def init(key: jax.Array, config: SSDConfig, num_objects: int) -> Params:
     if num_objects < 1:
         raise ValueError(f"num_objects must be >= 1, got {num_objects}")
     keys = jax.random.split(key, 8)
-    stn_points = [3, *config.stn_point_widths]
-    stn_head = [config.stn_point_widths[-1], *config.stn_head_widths, 9]
-    pointnet = [3, *config.pointnet_widths]
-    force = {
-        "stn_points": _mlp_init(keys[0], stn_points),
-        "stn_head": _mlp_init(keys[1], stn_head),
-        "pointnet": _mlp_init(keys[2], pointnet),
-        "contact_code": _dense_init(keys[3], config.pointnet_widths[-1], config.contact_code_dim),
-        "force_code": _dense_init(keys[4], config.contact_code_dim + 3, config.force_code_dim),
-    }
-    hyper_widths = [config.object_code_dim + config.force_code_dim, *config.hyper_widths]
-    hyper = _mlp_init(keys[5], hyper_widths)
-    hyper.append(_dense_init(
+    force = layers.force_encoder_init(keys[:5], config.force_widths)
+    hyper_widths = [config.object_code_size + config.force_code_size, *config.hyper_widths]
+    hyper = layers.mlp_init(keys[5], hyper_widths)
+    hyper.append(layers.torch_linear(
         jax.random.fold_in(keys[5], 1), hyper_widths[-1], theta_size(config), config.film_init_scale
     ))
     od_keys = jax.random.split(keys[6], config.od_depth + 1)
     od_widths = [3] + [config.od_width] * config.od_depth
-    od_hidden = [_he_init(k, a, b) for k, a, b in zip(od_keys, od_widths[:-1], od_widths[1:])]
-    od_output = _dense_init(od_keys[-1], config.od_width, 3, config.od_output_init_scale)
+    od_hidden = [layers.he_normal(k, a, b) for k, a, b in zip(od_keys, od_widths[:-1], od_widths[1:])]
+    od_output = layers.torch_linear(od_keys[-1], config.od_width, 3, config.od_output_init_scale)
     alpha = config.object_code_init_std * jax.random.normal(
-        keys[7], (num_objects, config.object_code_dim), jnp.float32
+        keys[7], (num_objects, config.object_code_size), jnp.float32
     )
     return {"alpha": alpha, "force": force, "hyper": hyper, "od": {"hidden": od_hidden, "output": od_output}}
 
 
 def count_params(params: Params) -> dict[str, int]:
     """Parameter count per part ('alpha', 'force', 'hyper', 'od') and 'total'."""
-    counts = {
-        part: int(sum(np.size(leaf) for leaf in jax.tree_util.tree_leaves(params[part])))
-        for part in ("alpha", "force", "hyper", "od")
-    }
+    counts = {part: layers.count(params[part]) for part in PARTS}
     counts["total"] = sum(counts.values())
     return counts
-
-
-def _masked_max(features: jax.Array, mask: jax.Array) -> jax.Array:
-    return jnp.max(jnp.where(mask[:, None], features, -jnp.inf), axis=0)
-
-
-def _masked_mean(features: jax.Array, mask: jax.Array) -> jax.Array:
-    weights = mask.astype(features.dtype)
-    return jnp.sum(features * weights[:, None], axis=0) / jnp.maximum(jnp.sum(weights), 1.0)
 
 
 def force_code(params: Params, contact: jax.Array, contact_mask: jax.Array, force: jax.Array) -> jax.Array:
@@ -129,31 +78,15 @@ def force_code(params: Params, contact: jax.Array, contact_mask: jax.Array, forc
       force: (3,) float32 reaction force.
 
     Returns:
-      (force_code_dim,) float32.
+      (force_code_size,) float32.
     """
-    f = params["force"]
-    h = contact
-    for layer in f["stn_points"]:
-        h = jax.nn.relu(_dense(layer, h))
-    h = _masked_max(h, contact_mask)
-    for layer in f["stn_head"][:-1]:
-        h = jax.nn.relu(_dense(layer, h))
-    transform = _dense(f["stn_head"][-1], h).reshape(3, 3) + jnp.eye(3, dtype=h.dtype)
-    h = contact @ transform
-    for layer in f["pointnet"][:-1]:
-        h = jax.nn.relu(_dense(layer, h))
-    h = _masked_mean(_dense(f["pointnet"][-1], h), contact_mask)
-    code = jax.nn.relu(_dense(f["contact_code"], h))
-    return _dense(f["force_code"], jnp.concatenate([code, force]))
+    return layers.force_encoder(params["force"], contact, contact_mask, force)[0]
 
 
 def modulation(params: Params, object_id: jax.Array, z: jax.Array) -> jax.Array:
     """theta = Psi(alpha[object_id], z): (2 * od_depth, od_width) FiLM (gamma, beta) rows."""
     h = jnp.concatenate([params["alpha"][object_id], z])
-    hyper = params["hyper"]
-    for layer in hyper[:-1]:
-        h = jax.nn.relu(_dense(layer, h))
-    theta = _dense(hyper[-1], h)
+    theta = layers.relu_mlp(params["hyper"], h)
     width = params["od"]["output"]["kernel"].shape[0]
     return theta.reshape(-1, width)
 
@@ -163,8 +96,8 @@ def apply_od(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
     h = points
     for depth, layer in enumerate(params["od"]["hidden"]):
         gamma, beta = theta[2 * depth], theta[2 * depth + 1]
-        h = jax.nn.relu(_dense(layer, h) * (1.0 + gamma) + beta)
-    return _dense(params["od"]["output"], h)
+        h = jax.nn.relu(layers.dense(layer, h) * (1.0 + gamma) + beta)
+    return layers.dense(params["od"]["output"], h)
 
 
 def displace(params: Params, object_id: jax.Array, z: jax.Array, points: jax.Array) -> jax.Array:
@@ -173,7 +106,7 @@ def displace(params: Params, object_id: jax.Array, z: jax.Array, points: jax.Arr
     Args:
       params: the SSD parameters.
       object_id: int scalar, row of ``params['alpha']``.
-      z: (force_code_dim,) force code from ``force_code``.
+      z: (force_code_size,) force code from ``force_code``.
       points: (N, 3) float32.
 
     Returns:

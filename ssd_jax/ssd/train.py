@@ -22,11 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ssd_jax import render, training
-from ssd_jax.data import DataError, Dataset, Scene
+from ssd_jax import training
+from ssd_jax.data import DataError, Dataset
+from ssd_jax.data.packing import pad_contacts, pad_rows
+from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import loss as ssd_loss
 from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig, from_dict
+from ssd_jax.ssd.reconstruct import contact_points, template_of
 
 TRIVIAL_CONTACTS_FILE = "trivial_contacts.npz"
 DEFAULT_TRIVIAL_PATCH = 16  # nominal patch size when the training set has no deformed scene
@@ -39,6 +42,7 @@ class Run:
     params: dict
     config: SSDConfig
     num_objects: int
+    object_ids: tuple[int, ...]  # objects of the training set: the codes that were trained
     trivial_contacts: dict[int, np.ndarray]  # object id -> (K, 3) nominal contact patch
     train_seconds: float
     steps: int
@@ -87,41 +91,17 @@ def trivial_contacts(dataset: Dataset, config: SSDConfig) -> dict[int, np.ndarra
     return patches
 
 
-def contact_points(scene: Scene, patches: dict[int, np.ndarray], max_points: int) -> np.ndarray:
-    """The contact set the force encoder sees: the scene's, or the object's trivial patch if nominal.
-
-    Sets larger than ``max_points`` keep ``max_points`` evenly spaced points.
-    """
-    if scene.is_nominal:
-        if scene.object_id in patches:
-            contact = patches[scene.object_id]
-        else:  # an object never seen nominal: any patch serves, the force is zero
-            contact = patches[min(patches)]
-    else:
-        contact = scene.contact
-    if len(contact) > max_points:
-        contact = contact[np.linspace(0, len(contact) - 1, max_points).round().astype(int)]
-    return contact
-
-
 def scene_arrays(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> dict:
     """Every scene's training arrays, padded to common sizes, as device arrays with a leading scene axis."""
     scenes = dataset.scenes
     contacts = [contact_points(s, patches, config.max_contact_points) for s in scenes]
-    contact, contact_mask = render.pad_contacts(contacts, size=max(len(c) for c in contacts))
-
-    def pad(arrays: list[np.ndarray]) -> np.ndarray:
-        out = np.zeros((len(arrays), max(len(a) for a in arrays), 3), np.float32)
-        for k, a in enumerate(arrays):
-            out[k, : len(a)] = a
-        return out
-
+    contact, contact_mask = pad_contacts(contacts, size=max(len(c) for c in contacts))
     arrays = {
         "object_id": np.array([s.object_id for s in scenes], np.int32),
-        "points": pad([s.points for s in scenes]),
-        "closest": pad([s.closest for s in scenes]),
+        "points": pad_rows([s.points for s in scenes]),
+        "closest": pad_rows([s.closest for s in scenes]),
         "num_points": np.array([len(s.points) for s in scenes], np.int32),
-        "surface": pad([s.surface for s in scenes]),
+        "surface": pad_rows([s.surface for s in scenes]),
         "num_surface": np.array([len(s.surface) for s in scenes], np.int32),
         "contact": contact,
         "contact_mask": contact_mask,
@@ -185,6 +165,7 @@ def _run_record(config: SSDConfig, dataset: Dataset) -> dict:
     return {
         "ssd": dataclasses.asdict(config),
         "num_objects": dataset.num_objects,
+        "object_ids": list(dataset.object_ids),
         "num_scenes": len(dataset),
         "data": dataset_fingerprint(dataset),
     }
@@ -212,9 +193,7 @@ def train_ssd(
     counts = model.count_params(state.params)
     if progress:
         print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
-    template = render.cylinder_template(
-        config.template_vertices, config.template_radius, config.template_height
-    )
+    template = template_of(config)
     data = scene_arrays(dataset, patches, config)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
     steps_per_epoch, num_steps = schedule(len(dataset), config)
@@ -234,7 +213,7 @@ def train_ssd(
     )
     return Run(
         params=result.state.params, config=config, num_objects=num_objects,
-        trivial_contacts=patches, train_seconds=result.train_seconds, steps=result.steps,
+        object_ids=dataset.object_ids, trivial_contacts=patches, train_seconds=result.train_seconds, steps=result.steps,
         epochs=result.epochs, run_dir=run_dir,
     )
 
@@ -264,6 +243,21 @@ def load_run(run_dir: str | Path) -> Run:
     steps_per_epoch, _ = schedule(int(record["num_scenes"]), config)
     epochs = int(state.step) / steps_per_epoch
     return Run(
-        params=state.params, config=config, num_objects=num_objects, trivial_contacts=patches,
+        params=state.params, config=config, num_objects=num_objects,
+        object_ids=tuple(record.get("object_ids", range(num_objects))), trivial_contacts=patches,
         train_seconds=train_seconds, steps=int(state.step), epochs=epochs, run_dir=run_dir,
+    )
+
+
+def trained_model(run: Run) -> TrainedModel:
+    """The method contract's view of a run."""
+    return TrainedModel(
+        method="ssd",
+        params=run.params,
+        config=run.config,
+        num_params=model.count_params(run.params)["total"],
+        train_seconds=run.train_seconds,
+        epochs=int(round(run.epochs)),
+        out_dir=str(run.run_dir),
+        extras={"trivial_contacts": run.trivial_contacts, "trained_objects": frozenset(run.object_ids)},
     )

@@ -98,7 +98,7 @@ def test_padded_contacts_give_the_unpadded_code(smoke_params):
 def test_displace_jit_equals_eager_and_vmap_equals_loop(smoke_params):
     rng = np.random.default_rng(3)
     points = jnp.asarray(rng.uniform(-1, 1, (4, 30, 3)), jnp.float32)
-    codes = jnp.asarray(rng.normal(size=(4, SMOKE.force_code_dim)), jnp.float32)
+    codes = jnp.asarray(rng.normal(size=(4, SMOKE.force_code_size)), jnp.float32)
     ids = jnp.array([0, 1, 2, 1])
     eager = model.displace(smoke_params, ids[0], codes[0], points[0])
     jitted = jax.jit(model.displace)(smoke_params, ids[0], codes[0], points[0])

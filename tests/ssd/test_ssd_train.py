@@ -7,7 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from ssd_jax import render, ssd, training
+from ssd_jax import ssd, training
+from ssd_jax.ssd.reconstruct import cylinder_template
 from ssd_jax.data import DataError, Dataset
 from ssd_jax.methods import ReconstructionFailure
 from ssd_jax.ssd import config as ssd_config
@@ -21,7 +22,7 @@ def test_one_training_step_lowers_the_loss(small_dataset):
     config = dataclasses.replace(SMOKE, lr_networks=1e-3, lr_object_codes=1e-3)
     patches = ssd_train.trivial_contacts(small_dataset, config)
     data = ssd_train.scene_arrays(small_dataset, patches, config)
-    template = render.cylinder_template(config.template_vertices).vertices
+    template = cylinder_template(config.template_vertices).vertices
     batch = {"scenes": data, "template": template, "index": np.arange(config.batch_size, dtype=np.int32)}
     loss_fn = functools.partial(ssd_train.batch_loss, config)
     state = ssd_train.fresh_state(config, small_dataset.num_objects)
@@ -62,7 +63,7 @@ def test_fit_and_reconstruct_give_watertight_template_meshes(small_dataset, tmp_
     model = ssd.fit(small_dataset, tmp_path, preset="smoke", progress=False)
     assert model.method == "ssd" and model.epochs == SMOKE.epochs
     assert model.num_params == sum(np.size(x) for x in jax.tree_util.tree_leaves(model.params))
-    template = render.cylinder_template(SMOKE.template_vertices)
+    template = cylinder_template(SMOKE.template_vertices)
     unknown = make_sphere_scene(7, 99, np.array([1.0, 0.0, 0.0]), np.random.default_rng(0))
     scenes = [small_dataset.nominal(0), small_dataset.deformed(1)[0], unknown]
     meshes = ssd.reconstruct(model, scenes)

@@ -1,4 +1,4 @@
-"""The SSD command line end to end on tiny sphere data: train, render a PLY, evaluate, refuse bad input."""
+"""The command line (``python -m ssd_jax``) end to end with SSD on tiny data: train, render, evaluate, refusals."""
 
 import json
 
@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from ssd_jax import __main__ as cli
-from ssd_jax import render
+from ssd_jax.ssd.reconstruct import cylinder_template
 from ssd_jax.data import save
 from ssd_jax.ssd import config as ssd_config
 from tests.helpers import make_dataset
@@ -35,7 +35,7 @@ def test_render_writes_a_watertight_template_mesh(trained_run):
     out = folder / "shape.ply"
     cli.main(["render", "--run", str(run), "--object", "1", "--force", "0.5,1.0,0", "--out", str(out)])
     mesh = trimesh.load(out, force="mesh", process=False)
-    template = render.cylinder_template(ssd_config.preset("smoke").template_vertices)
+    template = cylinder_template(ssd_config.preset("smoke").template_vertices)
     assert mesh.is_watertight
     assert len(mesh.faces) == len(template.faces) and len(mesh.vertices) == len(template.vertices)
 
@@ -54,12 +54,13 @@ def test_evaluate_scores_every_test_scene(trained_run):
     _, run = trained_run
     cli.main(["evaluate", "--run", str(run), "--points", "500"])
     metrics = json.loads((run / "metrics.json").read_text())
-    assert metrics["nominal"]["count"] == 2 and metrics["deformed"]["count"] == 6
+    assert metrics["nominal"]["num_scenes"] == 2 and metrics["deformed"]["num_scenes"] == 6
     assert all(entry["cd"] > 0 for entry in metrics["per_scene"])
+    assert all(0.0 <= entry["fscore"]["0.01"] <= 1.0 for entry in metrics["per_scene"])
 
 
 @pytest.mark.parametrize("arguments, message", [
-    (["--object", "5", "--force", "0,1,0"], "objects 0..1"),
+    (["--object", "5", "--force", "0,1,0"], "object 5 has no trained code"),
     (["--object", "0", "--force", "0,1"], "three"),
     (["--object", "0", "--force", "0,nan,0"], "finite"),
 ])

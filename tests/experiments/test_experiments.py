@@ -90,11 +90,11 @@ def oracle_results(tmp_path_factory):
     root = tmp_path_factory.mktemp("oracle")
     dataset = dense_sphere_dataset()
     data = save(dataset, root / "spheres.npz")
-    methods = {"ssd": OracleSpheres("ssd"), "virdo": OracleSpheres("virdo", {1, 5})}
+    oracles = {"ssd": OracleSpheres("ssd"), "virdo": OracleSpheres("virdo", {1, 5})}
     argv = ["--preset", "smoke", "--data", str(data), "--quiet"]
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(root)
-        patch.setattr(common, "load_method", lambda name: methods[name])
+        patch.setattr(common.methods, "get", lambda name: oracles[name])
         documents = {
             "highest": force_gen.main(["--split", "highest"] + argv),
             "direction": force_gen.main(["--split", "direction", "--method", "all"] + argv),
@@ -104,9 +104,9 @@ def oracle_results(tmp_path_factory):
             "k3_all": object_gen.main(["--k", "3", "--target", "all"] + argv),
             "efficiency": efficiency.main(argv),
         }
-        fit_calls = methods["ssd"].fit_calls
+        fit_calls = oracles["ssd"].fit_calls
         documents["highest_again"] = force_gen.main(["--split", "highest", "--fresh"] + argv)
-        documents["refits"] = methods["ssd"].fit_calls - fit_calls
+        documents["refits"] = oracles["ssd"].fit_calls - fit_calls
         documents["report"] = report.main([]).read_text()
     return root, dataset, documents
 
@@ -302,7 +302,7 @@ def test_report_of_one_preset_leaves_other_presets_out_of_the_tables(oracle_resu
 
 
 def test_paper_numbers_match_the_paper_text():
-    tex = Path(__file__).resolve().parents[2] / "shared" / "paper" / "shape-space-deformer.tex"
+    tex = Path(__file__).resolve().parents[3] / "shared" / "paper" / "shape-space-deformer.tex"
     if not tex.is_file():
         pytest.skip("the paper's source is not beside the checkout")
     plain = re.sub(r"\\mathbf\{([^}]*)\}", r"\1", tex.read_text())

@@ -1,0 +1,74 @@
+"""Writing files the project owns: atomic writes, JSON documents and markdown tables.
+
+An existing file is either left as it was (the write failed or was
+interrupted) or replaced whole; it is never half-written. A new file gets the
+ordinary permissions of a newly created file (0666 minus the umask), not the
+private 0600 of a temporary file.
+
+    write_atomically(path, lambda stream: stream.write(b"..."))
+    write_json(document, path)        # indented, strict JSON (NaN refused), atomic
+    write_text(text, path)            # atomic
+    markdown_table(header, rows)      # GitHub-flavoured; floats to 4 significant digits
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, BinaryIO
+
+
+def _default_file_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def write_atomically(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> Path:
+    """Calls ``write(stream)`` on a temporary file, then renames it to ``path``; returns ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            write(stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.chmod(temporary, _default_file_mode())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_text(text: str, path: str | os.PathLike) -> Path:
+    """Writes ``text`` (UTF-8) to ``path`` atomically; returns the path."""
+    return write_atomically(path, lambda stream: stream.write(text.encode()))
+
+
+def write_json(document: Any, path: str | os.PathLike, sort_keys: bool = False) -> Path:
+    """Writes ``document`` as indented strict JSON (a NaN or inf raises ValueError), atomically."""
+    text = json.dumps(document, indent=2, allow_nan=False, sort_keys=sort_keys) + "\n"
+    return write_text(text, path)
+
+
+def format_cell(value: Any) -> str:
+    """A table cell: floats to 4 significant digits, anything else as ``str``."""
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
+    """A GitHub-flavoured markdown table ending in a newline."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(format_cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def export_mesh(mesh, path: str | os.PathLike) -> Path:
+    """Writes a ``trimesh.Trimesh`` (or point cloud) as binary PLY, atomically; returns the path."""
+    data = mesh.export(file_type="ply")
+    return write_atomically(path, lambda stream: stream.write(data))

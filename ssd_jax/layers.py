@@ -1,0 +1,132 @@
+"""Layers every method builds from, as pure functions over parameter pytrees.
+
+A dense layer is ``{'kernel': (fan_in, fan_out), 'bias': (fan_out,)}``; an MLP
+is a list of them. Initialisers take a PRNG key:
+
+    torch_linear(key, fan_in, fan_out, scale=1)   U(+-scale/sqrt(fan_in)), PyTorch's Linear
+    he_normal(key, fan_in, fan_out, scale=1)      N(0, 2/fan_in) * scale^2 kernel, zero bias
+
+The force encoder F of VIRDO, which SSD reuses (DESIGN.md, "The method"):
+contact points (C, 3) -> STN3d (per-point ``stn_points`` widths, masked max
+pool, ``stn_head`` widths -> 9, plus the identity) gives a 3x3 transform; the
+transformed points go through the per-point ``pointnet`` widths (ReLU but
+after the last), a masked mean pool and Linear(-> contact code) + ReLU; then
+Linear([contact code, reaction force] -> force code). Contact sets are padded
+to a common size with a boolean mask; padded points never enter a pool, so
+padding does not change the code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+
+
+def torch_linear(key: jax.Array, fan_in: int, fan_out: int, scale: float = 1.0) -> dict:
+    """Kernel and bias U(+-scale/sqrt(fan_in)), PyTorch's default Linear/Conv1d init."""
+    kernel_key, bias_key = jax.random.split(key)
+    bound = scale / math.sqrt(fan_in)
+    return {
+        "kernel": jax.random.uniform(kernel_key, (fan_in, fan_out), jnp.float32, -bound, bound),
+        "bias": jax.random.uniform(bias_key, (fan_out,), jnp.float32, -bound, bound),
+    }
+
+
+def he_normal(key: jax.Array, fan_in: int, fan_out: int, scale: float = 1.0) -> dict:
+    """Kaiming-normal kernel for ReLU on fan-in, N(0, 2/fan_in) times ``scale``, and zero bias."""
+    std = scale * math.sqrt(2.0 / fan_in)
+    return {
+        "kernel": std * jax.random.normal(key, (fan_in, fan_out), jnp.float32),
+        "bias": jnp.zeros((fan_out,), jnp.float32),
+    }
+
+
+def dense(layer: dict, x: jax.Array) -> jax.Array:
+    """x @ kernel + bias: (..., fan_in) -> (..., fan_out)."""
+    return x @ layer["kernel"] + layer["bias"]
+
+
+def mlp_init(key: jax.Array, widths: Sequence[int]) -> list[dict]:
+    """PyTorch-default dense layers widths[0] -> widths[1] -> ... -> widths[-1]."""
+    keys = jax.random.split(key, len(widths) - 1)
+    return [torch_linear(k, a, b) for k, a, b in zip(keys, widths[:-1], widths[1:])]
+
+
+def relu_mlp(layers: Sequence[dict], x: jax.Array, final_relu: bool = False) -> jax.Array:
+    """Dense layers with ReLU between them (and after the last when ``final_relu``)."""
+    for depth, layer in enumerate(layers):
+        x = dense(layer, x)
+        if final_relu or depth < len(layers) - 1:
+            x = jax.nn.relu(x)
+    return x
+
+
+def masked_max(features: jax.Array, mask: jax.Array) -> jax.Array:
+    """(n, f) features, (n,) bool -> (f,) max over the rows where mask is True."""
+    return jnp.max(jnp.where(mask[:, None], features, -jnp.inf), axis=0)
+
+
+def masked_mean(features: jax.Array, mask: jax.Array) -> jax.Array:
+    """(n, f) features, (n,) bool -> (f,) mean over the rows where mask is True (0 if none)."""
+    weights = mask.astype(features.dtype)
+    return jnp.sum(features * weights[:, None], axis=0) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def count(tree) -> int:
+    """Number of scalars in a pytree of arrays or ShapeDtypeStructs."""
+    return int(sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(tree)))
+
+
+@dataclasses.dataclass(frozen=True)
+class ForceEncoderWidths:
+    """Layer widths of the force encoder; the defaults are VIRDO's."""
+
+    stn_points: tuple[int, ...] = (64, 128, 1024)  # STN3d per-point layers (max-pooled)
+    stn_head: tuple[int, ...] = (512, 256)  # STN3d layers from the pooled feature to the 3x3
+    pointnet: tuple[int, ...] = (64, 128, 64)  # PointNet per-point layers (mean-pooled)
+    contact_code: int = 4  # contact code, joined with the 3-d force
+    force_code: int = 12  # force code z
+
+
+def force_encoder_init(keys: Sequence[jax.Array], widths: ForceEncoderWidths) -> dict:
+    """Force encoder parameters from five keys (STN points, STN head, PointNet, two heads).
+
+    Returns ``{'stn_points': [...], 'stn_head': [...], 'pointnet': [...],
+    'contact_code': layer, 'force_code': layer}``, PyTorch's default init.
+    """
+    if len(keys) != 5:
+        raise ValueError(f"force_encoder_init needs 5 keys, got {len(keys)}")
+    return {
+        "stn_points": mlp_init(keys[0], [3, *widths.stn_points]),
+        "stn_head": mlp_init(keys[1], [widths.stn_points[-1], *widths.stn_head, 9]),
+        "pointnet": mlp_init(keys[2], [3, *widths.pointnet]),
+        "contact_code": torch_linear(keys[3], widths.pointnet[-1], widths.contact_code),
+        "force_code": torch_linear(keys[4], widths.contact_code + 3, widths.force_code),
+    }
+
+
+def force_encoder(
+    params: dict, contact: jax.Array, contact_mask: jax.Array, force: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """(force code, contact code) of one contact.
+
+    Args:
+      params: ``force_encoder_init``'s pytree.
+      contact: (C, 3) float32 contact points, padded.
+      contact_mask: (C,) bool, True for real contact points (at least one).
+      force: (3,) reaction force.
+
+    Returns:
+      ((force_code,), (contact_code,)) float32.
+    """
+    h = relu_mlp(params["stn_points"], contact, final_relu=True)
+    h = masked_max(h, contact_mask)
+    transform = relu_mlp(params["stn_head"], h).reshape(3, 3) + jnp.eye(3, dtype=h.dtype)
+    h = relu_mlp(params["pointnet"], contact @ transform)
+    contact_code = jax.nn.relu(dense(params["contact_code"], masked_mean(h, contact_mask)))
+    joined = jnp.concatenate([contact_code, force.astype(contact_code.dtype)])
+    return dense(params["force_code"], joined), contact_code
