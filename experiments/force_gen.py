@@ -36,7 +36,8 @@ def split_options(split: str, settings: common.Settings) -> dict:
 def render_table(document: dict) -> str:
     """table.md: Table II with this run's column filled, the paper's numbers beside ours."""
     return ("# Table II: force generalisation (CD x 1e3)\n\n"
-            + tables.table_ii({document["split"]: document}) + tables.run_notes(document)
+            + tables.table_ii({document["split"]: document}) + tables.run_metrics_table(document)
+            + tables.run_notes(document)
             + tables.figure_links(document))
 
 

@@ -60,7 +60,7 @@ def render_table(document: dict) -> str:
         f"{paper_numbers.PAPER_TARGET_OBJECT}.\n")
     return ("# Table III: object generalisation, k deformed samples of the target (CD x 1e3)\n\n"
             + tables.table_iii({options.get("k", 0): document}) + note
-            + tables.run_notes(document) + tables.figure_links(document))
+            + tables.run_metrics_table(document) + tables.run_notes(document) + tables.figure_links(document))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -9,7 +9,7 @@ float. ``None`` marks a cell the paper leaves empty or reports as impossible
 
 from __future__ import annotations
 
-METHOD_NAMES = {"virdo": "VIRDO", "ssd": "SSD"}
+METHOD_NAMES = {"nearest": "Nearest scene", "virdo": "VIRDO", "ssd": "SSD"}  # ours only: nearest
 
 # Table I: shape reconstruction with known deformations (split `known`).
 TABLE_I = {
@@ -54,6 +54,16 @@ TABLE_IV = {
 def value(number: str) -> float:
     """A paper number as a float ('52.6M' → 52.6e6)."""
     return float(number[:-1]) * 1e6 if number.endswith("M") else float(number)
+
+
+def table_i(method: str, group: str) -> tuple[str, str] | None:
+    """The paper's (mean, std) for a Table I cell, None if absent."""
+    return TABLE_I.get(method, {}).get(group)
+
+
+def table_iv(method: str) -> dict:
+    """The paper's Table IV row of a method ('—' cells for a method the paper does not have)."""
+    return TABLE_IV.get(method, {"params": "—", "train_hours": "—", "render_seconds": "—"})
 
 
 def table_ii(method: str, split: str) -> tuple[str, str] | None:

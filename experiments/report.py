@@ -19,8 +19,8 @@ import json
 from pathlib import Path
 
 from experiments import paper_numbers, tables
-from ssd_jax.io import markdown_table
 from experiments.common import EXPERIMENT_PRESETS, RESULTS_ROOT
+from ssd_jax.io import markdown_table, write_text
 
 REPORT_NAME = "REPORT.md"
 TABLE_EXPERIMENTS = ("shape_recon", "force_gen", "object_gen")  # runs with per-method results
@@ -78,7 +78,7 @@ def comparisons(table_one, table_two: dict, table_three: dict) -> list[str]:
             entry = table_one[1]["methods"].get(method)
             for group in ("nominal", "deformed"):
                 lines.append(comparison(f"Table I {group}", method,
-                                        paper_numbers.TABLE_I[method][group],
+                                        paper_numbers.table_i(method, group),
                                         None if entry is None else entry[group]))
         for split, (_, document) in table_two.items():
             lines.append(comparison(f"Table II {split}", method,
@@ -172,6 +172,17 @@ def build_report(results_root: Path, preset: str | None = None) -> str:
                   source_line({f"k = {k}": item for k, item in cells.items()})]
         shown += list(cells.values())
 
+    columns = {}
+    if table_one:
+        columns.update({f"known, {group}": (table_one[1], group) for group in ("nominal", "deformed")})
+    columns.update({split: (doc, None) for split, (_, doc) in table_two.items()})
+    columns.update({("No deformed" if k == 0 else f"k = {k}"): (doc, None) for k, (_, doc) in table_three.items()})
+    lines += ["## Chamfer beside F-score and normal consistency\n",
+              "Tables I-III again, with the F-score at tau = 0.01 and 0.02 (normalised units) and the "
+              "normal consistency (mean |cos| of nearest pairs, both ways), from the same samples as "
+              "the Chamfer distance; mean ± std over the successful scenes.\n",
+              tables.metrics_table(columns) if columns else "No run yet.\n"]
+
     table_four = newest(select(found, "efficiency"))
     lines += ["## Table IV: model efficiency\n",
               tables.table_iv({} if table_four is None else table_four[1]["methods"])]
@@ -232,7 +243,7 @@ def main(argv: list[str] | None = None) -> Path:
     if not Path(args.results).is_dir():
         raise SystemExit(f"{args.results} is not a folder; run an experiment first")
     path = Path(args.results) / REPORT_NAME
-    path.write_text(build_report(args.results, args.preset))
+    write_text(build_report(args.results, args.preset), path)
     print(f"wrote {path}")
     return path
 

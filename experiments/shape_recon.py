@@ -26,7 +26,8 @@ SPLIT = "known"
 def render_table(document: dict) -> str:
     """table.md: Table I with the paper's numbers beside ours, then the run's facts and figures."""
     return ("# Table I: shape reconstruction with known deformations (CD x 1e3)\n\n"
-            + tables.table_i(document) + tables.run_notes(document)
+            + tables.table_i(document) + tables.run_metrics_table(document, ("nominal", "deformed"))
+            + tables.run_notes(document)
             + tables.figure_links(document))
 
 

@@ -3,15 +3,18 @@
 Each ``table_*`` function takes the ``metrics.json`` documents of the runs
 that fill it (absent runs print "not run") and returns markdown. The same
 functions write each run's ``table.md`` and the gathered ``results/REPORT.md``.
-Rows follow the paper: VIRDO first, then SSD.
+Rows follow the paper, VIRDO then SSD, after the ``nearest`` lookup (ours
+only). ``metrics_table`` is the second table of every run: Chamfer beside
+F-score and normal consistency.
 """
 
 from __future__ import annotations
 
 from experiments import paper_numbers
 from ssd_jax.io import markdown_table
+from ssd_jax.scoring import FSCORE_TAUS, tau_key
 
-ROW_ORDER = ("virdo", "ssd")
+ROW_ORDER = ("nearest", "virdo", "ssd")
 NOT_RUN = "not run"
 
 
@@ -46,10 +49,10 @@ def table_i(document: dict | None) -> str:
     rows = []
     for method in ROW_ORDER:
         entry = _method_entry(document, method)
-        paper = paper_numbers.TABLE_I[method]
         row = [paper_numbers.METHOD_NAMES[method]]
         for group in ("nominal", "deformed"):
-            row += [fmt_paper(paper[group]), fmt_ours(None if entry is None else entry[group])]
+            row += [fmt_paper(paper_numbers.table_i(method, group)),
+                    fmt_ours(None if entry is None else entry[group])]
         rows.append(row)
     return markdown_table(header, rows)
 
@@ -97,7 +100,7 @@ def table_iv(entries: dict[str, dict]) -> str:
               "Training h (ours)", "Rendering s (paper)", "Rendering s (ours)"]
     rows = []
     for method in ROW_ORDER:
-        paper = paper_numbers.TABLE_IV[method]
+        paper = paper_numbers.table_iv(method)
         entry = entries.get(method)
         ours = [NOT_RUN] * 3 if entry is None else [
             fmt_params(entry["params"]),
@@ -107,6 +110,51 @@ def table_iv(entries: dict[str, dict]) -> str:
         rows.append([paper_numbers.METHOD_NAMES[method], paper["params"], ours[0],
                      paper["train_hours"], ours[1], paper["render_seconds"], ours[2]])
     return markdown_table(header, rows)
+
+
+def fmt_mean_std(pair: dict | None) -> str:
+    """'mean ± std' of a {mean, std} summary, '—' when empty."""
+    if pair is None or pair["mean"] is None:
+        return "—"
+    return f"{pair['mean']:.3f} ± {pair['std']:.3f}"
+
+
+def metric_cells(entry: dict | None) -> list[str]:
+    """CD, F@tau for each tau, normal consistency of a method entry (or group)."""
+    if entry is None:
+        return [NOT_RUN] * (2 + len(FSCORE_TAUS))
+    cd = "—" if entry["cd_mean"] is None else f"{fmt_number(entry['cd_mean'])} ± {fmt_number(entry['cd_std'])}"
+    return ([cd] + [fmt_mean_std(entry["fscore"][tau_key(tau)]) for tau in FSCORE_TAUS]
+            + [fmt_mean_std(entry["normal_consistency"])])
+
+
+def metrics_table(columns: dict[str, tuple[dict | None, str | None]]) -> str:
+    """Chamfer x 1e3, F-score and normal consistency, one row per (column, method).
+
+    ``columns`` maps a label (a split, "known, nominal") to (metrics document,
+    scene group or None for all test scenes).
+    """
+    header = ["Split", "Method", "CD x 1e3", *[f"F@{tau:g}" for tau in FSCORE_TAUS], "Normal consistency"]
+    rows = []
+    for label, (document, group) in columns.items():
+        for method in ROW_ORDER:
+            entry = _method_entry(document, method)
+            if entry is not None and group is not None:
+                entry = entry[group]
+            if document is not None and _method_entry(document, method) is not None:
+                rows.append([label, paper_numbers.METHOD_NAMES[method], *metric_cells(entry)])
+    return markdown_table(header, rows) if rows else f"{NOT_RUN}\n"
+
+
+def run_metrics_table(document: dict, groups: tuple[str, ...] = ()) -> str:
+    """The metrics table of one run: every test scene, or each scene group apart."""
+    split = document["split"]
+    columns = ({f"{split}, {group}": (document, group) for group in groups} if groups
+               else {split: (document, None)})
+    return ("\n## Chamfer, F-score and normal consistency\n\n"
+            f"F-score at tau (normalised units) and normal consistency (|cos|, both ways), from the "
+            f"same {document['eval']['num_points']} samples per reconstruction as the Chamfer "
+            "distance; mean ± std over the successful scenes.\n\n" + metrics_table(columns))
 
 
 def run_notes(document: dict) -> str:

@@ -108,6 +108,12 @@ def command_render(args: argparse.Namespace) -> None:
     milliseconds = 1e3 * (time.perf_counter() - start)
     if isinstance(mesh, methods.ReconstructionFailure):
         raise SystemExit(f"no mesh for object {args.object}: {mesh.reason}")
+    if isinstance(mesh, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
+        import trimesh
+
+        path = export_mesh(trimesh.PointCloud(mesh.points), args.out)
+        print(f"{path}: {len(mesh.points)} surface points (a point cloud), in {milliseconds:.1f} ms")
+        return
     path = export_mesh(mesh, args.out)
     print(f"{path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight "
           f"{mesh.is_watertight}, rendered in {milliseconds:.1f} ms")

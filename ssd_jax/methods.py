@@ -30,6 +30,7 @@ from typing import Any
 REGISTRY = {
     "ssd": "ssd_jax.ssd",
     "virdo": "ssd_jax.virdo",
+    "nearest": "ssd_jax.nearest",
 }
 EXPORTS = ("PRESETS", "fit", "load", "reconstruct", "render")
 

@@ -13,7 +13,15 @@ function of the dataset and its options, deterministic for a seed:
                  (chosen by ``seed``) stay in train
 
 Nominal shapes are always in train (``known`` also tests them). Scenes keep
-the dataset's order. Forces are ranked by magnitude in float64, ties broken
+the dataset's order.
+
+``validation(name, train, **options) -> Split(train, validation)`` carves
+validation scenes out of a split's *training* set by the split's own rule, so
+that settings are chosen without looking at test scenes: ``highest`` holds
+out each object's next-highest forces, ``lowest`` the next-lowest, ``random``
+another draw, ``direction`` the training forces with the smallest u_y,
+``no_deformed``/``k_deformed`` the deformations of another target object, and
+``known`` (whose test set is its training set) a random draw. Forces are ranked by magnitude in float64, ties broken
 by deformation id; random choices draw from deformations sorted by id.
 """
 
@@ -155,6 +163,50 @@ _SPLITS: dict[str, Callable[..., Split]] = {
     "k_deformed": k_deformed,
 }
 NAMES = tuple(_SPLITS)
+
+
+def _direction_validation(train: Dataset, num_withheld: int) -> Split:
+    """Each object's ``num_withheld`` training forces with the smallest u_y."""
+    return _withheld_per_object(
+        train, num_withheld, lambda d: sorted(d, key=lambda s: (float(s.force[1]), s.deform_id))[:num_withheld])
+
+
+def validation_target(train: Dataset, target: int) -> int:
+    """The object whose deformations validate a no_deformed/k_deformed split: the next object id
+    after ``target`` (cyclically) that has deformations in ``train``."""
+    candidates = [o for o in train.object_ids if o != target and train.deformed(o)]
+    if not candidates:
+        raise DataError(f"no object besides target {target} has deformations to validate on")
+    later = [o for o in candidates if o > target]
+    return later[0] if later else candidates[0]
+
+
+def validation(name: str, train: Dataset, **options) -> Split:
+    """Validation scenes carved out of split ``name``'s training set ``train`` by the split's rule.
+
+    ``options`` are the split's own (as given to ``make``); ``num_withheld``
+    (default DEFAULT_NUM_WITHHELD) also sizes the ``direction`` and ``known``
+    validation sets. Returns Split(train=what is left to train on,
+    test=the validation scenes).
+    """
+    count = options.get("num_withheld", DEFAULT_NUM_WITHHELD)
+    if name in ("random", "known"):
+        split = random(train, count, options.get("seed", 0) + 1)
+    elif name == "lowest":
+        split = lowest(train, count)
+    elif name == "highest":
+        split = highest(train, count)
+    elif name == "direction":
+        split = _direction_validation(train, count)
+    elif name in ("no_deformed", "k_deformed"):
+        other = validation_target(train, options.get("target", DEFAULT_TARGET))
+        split = (no_deformed(train, other) if name == "no_deformed"
+                 else k_deformed(train, options["k"], other, options.get("seed", 0)))
+    else:
+        raise DataError(f"unknown split {name!r}; valid splits: {', '.join(NAMES)}")
+    if not split.test.scenes:
+        raise DataError(f"split {name!r}: the validation set is empty for this training set")
+    return split
 
 
 def make(name: str, dataset: Dataset, **options) -> Split:

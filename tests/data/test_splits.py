@@ -167,3 +167,35 @@ def test_empty_test_set_is_an_error(dataset):
     upward = dataset.select(lambda s: s.force[1] >= 0)
     with pytest.raises(DataError, match=r"split 'direction' leaves the test set empty"):
         splits.make("direction", upward)
+
+
+def test_validation_scenes_come_from_the_training_set_by_the_split_rule():
+    dataset = make_dataset(num_objects=3, num_deformations=8)
+    for name, options in [("highest", {"num_withheld": 2}), ("lowest", {"num_withheld": 2}),
+                          ("random", {"num_withheld": 2, "seed": 0}), ("direction", {"num_withheld": 2}),
+                          ("no_deformed", {"target": 1}), ("k_deformed", {"k": 2, "target": 1, "seed": 0})]:
+        split = splits.make(name, dataset, **{k: v for k, v in options.items()
+                                               if not (name == "direction" and k == "num_withheld")})
+        carved = splits.validation(name, split.train, **options)
+        test_keys = {s.key for s in split.test}
+        validation_keys = {s.key for s in carved.test}
+        assert validation_keys and not validation_keys & test_keys, name
+        assert validation_keys | {s.key for s in carved.train} == {s.key for s in split.train}, name
+        assert not validation_keys & {s.key for s in carved.train}, name
+    # highest: each object's validation forces are the largest left in training, below every test force.
+    split = splits.make("highest", dataset, num_withheld=2)
+    carved = splits.validation("highest", split.train, num_withheld=2)
+    for object_id in dataset.object_ids:
+        norm = lambda scenes: [float(np.linalg.norm(s.force)) for s in scenes if s.object_id == object_id]  # noqa: E731
+        assert max(norm(carved.train.deformed())) <= min(norm(carved.test)) <= max(norm(carved.test))
+        assert max(norm(carved.test)) <= min(norm(split.test))
+    # direction: the validation forces have the smallest u_y of the (u_y >= 0) training forces.
+    split = splits.make("direction", dataset)
+    carved = splits.validation("direction", split.train, num_withheld=2)
+    for object_id in dataset.object_ids:
+        held = [s.force[1] for s in carved.test if s.object_id == object_id]
+        kept = [s.force[1] for s in carved.train.deformed() if s.object_id == object_id]
+        assert max(held) <= min(kept) and min(held) >= 0
+    # no_deformed: another object's deformations, the target's never.
+    carved = splits.validation("no_deformed", splits.make("no_deformed", dataset, target=1).train, target=1)
+    assert {s.object_id for s in carved.test} == {2}

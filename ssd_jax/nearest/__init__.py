@@ -1,0 +1,42 @@
+"""The ``nearest`` baseline: a lookup of the nearest training scene, which learns nothing.
+
+For each scene it returns the ground-truth surface of the training scene of
+the same object with the nearest (reaction force, contact centroid), each
+feature standardised over the deformed training scenes; a nominal scene, or
+an object without deformed training scenes, gets its nominal training scene.
+It has no parameters and no training. Shown beside SSD and VIRDO in every
+table: a method that truly learns the deformation must beat it.
+
+Modules: ``config`` (what is kept), ``model`` (the features), ``loss`` (the
+lookup's distance), ``train`` (the library on disk), ``reconstruct`` (the
+lookup).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ssd_jax.data import Dataset
+from ssd_jax.methods import TrainedModel
+from ssd_jax.nearest import config as configs
+from ssd_jax.nearest.config import NearestConfig
+from ssd_jax.nearest.reconstruct import reconstruct, render
+from ssd_jax.nearest.train import fit_library, load_run
+
+PRESETS = tuple(configs.PRESETS)
+
+
+def fit(train: Dataset, out_dir: str | Path, preset: str | NearestConfig = "cpu", seed: int = 0,
+        fresh: bool = False, progress: bool = True) -> TrainedModel:
+    """Builds the lookup's library of ``train`` in ``out_dir`` (always anew: it takes a second)."""
+    del fresh, progress  # nothing to resume, nothing long enough for a progress bar
+    config = preset if isinstance(preset, NearestConfig) else configs.preset(preset, seed=seed)
+    return fit_library(train, out_dir, config)
+
+
+def load(run_dir: str | Path) -> TrainedModel:
+    """The library written by ``fit``."""
+    return load_run(run_dir)
+
+
+__all__ = ["PRESETS", "NearestConfig", "configs", "fit", "load", "reconstruct", "render"]
