@@ -90,7 +90,8 @@ def oracle_results(tmp_path_factory):
     root = tmp_path_factory.mktemp("oracle")
     dataset = dense_sphere_dataset()
     data = save(dataset, root / "spheres.npz")
-    oracles = {"ssd": OracleSpheres("ssd"), "virdo": OracleSpheres("virdo", {1, 5})}
+    oracles = {"ssd": OracleSpheres("ssd"), "virdo": OracleSpheres("virdo", {1, 5}),
+               "nearest": OracleSpheres("nearest")}
     argv = ["--preset", "smoke", "--data", str(data), "--quiet"]
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(root)
@@ -181,7 +182,7 @@ def test_failures_are_listed_and_counted(oracle_results):
     document = documents["direction"]
     out = root / "results" / "force_gen" / "direction"
     test_keys = {s.key for s in dataset.deformed() if s.force[1] < 0}
-    check_schema(document, out, len(test_keys), ("ssd", "virdo"))
+    check_schema(document, out, len(test_keys), ("ssd", "virdo", "nearest"))
     failed_ids = {d for _, d in test_keys} & {1, 5}
     assert failed_ids, "the fixture must make some test scene fail"
     virdo = document["methods"]["virdo"]
@@ -286,6 +287,13 @@ def test_report_puts_paper_and_ours_side_by_side(oracle_results):
     assert table_row(page, "| SSD | 1.0M") == ["SSD", "1.0M", "1.2k", "0.450",
                                                       "0.003", "0.2", render]
     assert "| VIRDO | 52.6M | not run |" in page
+    nearest = documents["direction"]["methods"]["nearest"]
+    table_two = page.split("## Table II")[1]
+    assert table_row(table_two, "| Nearest scene |")[8] == f"{nearest['cd_mean']:.4g} ± {nearest['cd_std']:.4g}"
+    # The oracle's spheres are OFFSET = 0.1 from the truth, beyond both F-score thresholds,
+    # and concentric with it, so their normals agree: F = 0 and normal consistency ~ 1.
+    cells = table_row(page, "| highest | SSD |")
+    assert cells[3] == cells[4] == "0.000 ± 0.000" and cells[5].startswith(("0.99", "1.000"))
     assert "force_gen/highest/figures/cd_per_scene.png" in page
     ratio = ours["cd_mean"] / 1.993  # the oracle's CD (>= 10) is above the paper's 1.993
     assert (f"- SSD, Table II highest: ours {ours['cd_mean']:.4g} vs paper 1.993: "
