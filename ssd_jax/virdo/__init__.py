@@ -1,15 +1,15 @@
-"""The VIRDO baseline (Wi et al. 2022) in JAX, trained and evaluated by the shared harness.
+"""The VIRDO baseline (Wi et al. 2022) in JAX, as the method contract of ``ssd_jax.methods`` asks.
 
-Exports the method contract of ``ssd_jax.methods``:
+    model = fit(train, out_dir, preset="cpu", seed=0)     # resumes / reuses the runs in out_dir
+    model = load(out_dir)                                 # a finished run, without its data
+    meshes = reconstruct(model, test.scenes)              # marching cubes, one per scene
+    mesh = render(model, object_id, contact, force)       # contact None: the nominal shape
 
-    fit(train, out_dir, preset="cpu", seed=0, fresh=False, progress=True) -> TrainedModel
-    reconstruct(model, scenes) -> list[trimesh.Trimesh | ReconstructionFailure]
-
-Modules: ``config`` (VirdoConfig and the presets paper / cpu / smoke),
-``model`` (hyper-networks, force encoder, parameter counts), ``loss``
-(VIRDO's loss terms), ``data`` (padded scenes, per-step batches), ``train``
-(the two stages), ``marching`` (marching cubes over [-1, 1]^3), ``render``
-(meshes of scenes).
+Modules: ``config`` (VirdoConfig: a config per stage and for rendering, the
+presets paper / cpu / smoke), ``model`` (hyper-networks, force encoder,
+parameter counts), ``data`` (padded scenes, per-step batches), ``loss``
+(VIRDO's loss terms), ``train`` (the two stages and the run on disk),
+``reconstruct`` (marching cubes over [-1, 1]^3, meshes of scenes).
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from ssd_jax.methods import TrainedModel
 from ssd_jax.virdo import config as configs
 from ssd_jax.virdo import train as _train
 from ssd_jax.virdo.config import VirdoConfig
-from ssd_jax.virdo.render import reconstruct
+from ssd_jax.virdo.reconstruct import reconstruct, render
 
-__all__ = ["fit", "reconstruct", "VirdoConfig", "configs"]
+PRESETS = tuple(configs.PRESETS)
 
 
 def fit(
@@ -36,9 +36,18 @@ def fit(
 ) -> TrainedModel:
     """Trains VIRDO on ``train`` (pretraining, then the main stage) into ``out_dir``.
 
-    ``preset`` names a preset of ``ssd_jax.virdo.config`` or is a VirdoConfig.
-    A finished run in ``out_dir`` with the same config and scenes is reused, an
-    unfinished one resumed, unless ``fresh``.
+    ``preset`` names a preset (``configs.preset(preset, seed=seed)``) or is a
+    VirdoConfig, whose own seed is used (``seed`` is then not read). A
+    finished run in ``out_dir`` with the same settings and scenes is reused,
+    an unfinished one resumed; ``fresh`` starts over.
     """
-    config = preset if isinstance(preset, VirdoConfig) else configs.get(preset)
-    return _train.fit(train, out_dir, config, seed=seed, fresh=fresh, progress=progress)
+    config = preset if isinstance(preset, VirdoConfig) else configs.preset(preset, seed=seed)
+    return _train.fit(train, out_dir, config, fresh=fresh, progress=progress)
+
+
+def load(run_dir: str | Path) -> TrainedModel:
+    """The finished VIRDO run in ``run_dir`` (both stages' last checkpoints)."""
+    return _train.load(run_dir)
+
+
+__all__ = ["PRESETS", "VirdoConfig", "configs", "fit", "load", "reconstruct", "render"]

@@ -2,11 +2,12 @@
 
 VIRDO trains on one scene per Adam step. Scenes have different numbers of
 query points and contact points, so they are stacked with padding and masks
-(``PackedScenes``) once, on the device; a jitted step picks its scene by index
-and, when ``points_per_step`` is set, draws that many of the scene's real
-query points uniformly without replacement (and as many rows of the object's
-nominal scene, whose on-surface ones are the correspondence target). With
-``points_per_step=None`` every real point is used, as VIRDO does.
+(``PackedScenes``, via ``ssd_jax.data.packing``) once, on the device; a
+jitted step picks its scene by index and, when ``points_per_step`` is set,
+draws that many of the scene's real query points uniformly without
+replacement (and as many rows of the object's nominal scene, whose on-surface
+ones are the correspondence target). With ``points_per_step=None`` every real
+point is used, as VIRDO does.
 """
 
 from __future__ import annotations
@@ -19,7 +20,32 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssd_jax.data import Scene
-from ssd_jax.virdo.loss import SceneBatch
+from ssd_jax.data.packing import draw_without_replacement, pad_rows, row_mask
+
+
+@flax.struct.dataclass
+class SceneBatch:
+    """One scene's query points for one step; padded rows have ``mask`` False.
+
+    points (N, 3) float32, sdf (N,) (exactly 0 marks an on-surface point),
+    normals (N, 3), mask (N,) bool; scene_points () float32: the scene's
+    number of real query points M; contact (C, 3), contact_mask (C,) bool,
+    force (3,); object_index () int32; nominal_points (K, 3), nominal_mask
+    (K,) bool: the object's nominal on-surface points, the correspondence
+    loss's target.
+    """
+
+    points: jax.Array
+    sdf: jax.Array
+    normals: jax.Array
+    mask: jax.Array
+    scene_points: jax.Array
+    contact: jax.Array
+    contact_mask: jax.Array
+    force: jax.Array
+    object_index: jax.Array
+    nominal_points: jax.Array
+    nominal_mask: jax.Array
 
 
 @flax.struct.dataclass
@@ -46,14 +72,8 @@ class PackedScenes:
 
     @property
     def num_scenes(self) -> int:
+        """S."""
         return int(self.points.shape[0])
-
-
-def _pad(arrays: Sequence[np.ndarray], length: int, trailing: tuple) -> np.ndarray:
-    out = np.zeros((len(arrays), length) + trailing, np.float32)
-    for i, array in enumerate(arrays):
-        out[i, : len(array)] = array
-    return out
 
 
 def pack(scenes: Sequence[Scene], nominal_rows: Sequence[int] | None = None) -> PackedScenes:
@@ -61,34 +81,21 @@ def pack(scenes: Sequence[Scene], nominal_rows: Sequence[int] | None = None) -> 
     if not scenes:
         raise ValueError("pack: no scenes to pack")
     num_points = max(len(s.points) for s in scenes)
-    num_contact = max(1, max(len(s.contact) for s in scenes))
-    counts = np.array([len(s.points) for s in scenes])
-    contact_counts = np.array([len(s.contact) for s in scenes])
+    num_contact = max(1, max(len(s.contact) for s in scenes))  # nominal scenes have none
+    counts = [len(s.points) for s in scenes]
     rows = [-1] * len(scenes) if nominal_rows is None else list(nominal_rows)
     return PackedScenes(
-        points=jnp.asarray(_pad([s.points for s in scenes], num_points, (3,))),
-        sdf=jnp.asarray(_pad([s.sdf for s in scenes], num_points, ())),
-        normals=jnp.asarray(_pad([s.normals for s in scenes], num_points, (3,))),
-        mask=jnp.asarray(np.arange(num_points)[None, :] < counts[:, None]),
-        count=jnp.asarray(counts.astype(np.float32)),
-        contact=jnp.asarray(_pad([s.contact for s in scenes], num_contact, (3,))),
-        contact_mask=jnp.asarray(np.arange(num_contact)[None, :] < contact_counts[:, None]),
+        points=jnp.asarray(pad_rows([s.points for s in scenes], num_points)),
+        sdf=jnp.asarray(pad_rows([s.sdf for s in scenes], num_points)),
+        normals=jnp.asarray(pad_rows([s.normals for s in scenes], num_points)),
+        mask=jnp.asarray(row_mask(counts, num_points)),
+        count=jnp.asarray(np.asarray(counts, np.float32)),
+        contact=jnp.asarray(pad_rows([s.contact for s in scenes], num_contact)),
+        contact_mask=jnp.asarray(row_mask([len(s.contact) for s in scenes], num_contact)),
         force=jnp.asarray(np.stack([s.force for s in scenes]).astype(np.float32)),
         object_index=jnp.asarray(np.array([s.object_id for s in scenes], np.int32)),
         nominal_row=jnp.asarray(np.array(rows, np.int32)),
     )
-
-
-def _draw_rows(key: jax.Array, mask: jax.Array, count: int | None) -> jax.Array:
-    """Indices of ``count`` rows drawn uniformly without replacement among real rows (all if None).
-
-    With fewer real rows than ``count`` some padded rows are drawn too; their
-    mask stays False, so they count for nothing.
-    """
-    if count is None or count >= mask.shape[0]:
-        return jnp.arange(mask.shape[0])
-    scores = jnp.where(mask, jax.random.uniform(key, mask.shape), -1.0)
-    return jax.lax.top_k(scores, count)[1]
 
 
 def scene_batch(
@@ -104,13 +111,13 @@ def scene_batch(
     None (pretraining) the target is an empty placeholder.
     """
     key_scene, key_nominal = jax.random.split(key)
-    rows = _draw_rows(key_scene, packed.mask[index], points_per_step)
+    rows = draw_without_replacement(key_scene, packed.mask[index], points_per_step)
     if nominal is None:
         nominal_points = jnp.zeros((1, 3), jnp.float32)
         nominal_mask = jnp.zeros((1,), bool)
     else:
         row = packed.nominal_row[index]
-        nominal_rows = _draw_rows(key_nominal, nominal.mask[row], points_per_step)
+        nominal_rows = draw_without_replacement(key_nominal, nominal.mask[row], points_per_step)
         nominal_points = nominal.points[row][nominal_rows]
         nominal_mask = nominal.mask[row][nominal_rows] & (nominal.sdf[row][nominal_rows] == 0.0)
     return SceneBatch(

@@ -1,14 +1,17 @@
 """VIRDO's losses, as its public code computes them (``loss_functions.py``, ``virdo.py``).
 
-Each loss takes the trainable part of the parameters, the frozen part and one
-scene's ``SceneBatch`` and returns ``(loss, stats)``, stats a dict of named,
-already weighted terms (``loss/sdf``, ...) that sum to the loss.
+Each loss takes the trainable part of the parameters, the frozen part, one
+scene's ``SceneBatch`` (``ssd_jax.virdo.data``) and the ``VirdoConfig`` and
+returns ``(loss, stats)``, stats a dict of named, already weighted scalar terms
+(``loss/sdf``, ...) and ``loss/total``, their sum, which is the loss. The
+weights k_sdf ... k_emb and the clip are ``config.pretrain``'s in both stages;
+k_cd is ``config.main``'s.
 
 SDF terms (both stages), each a mean over *all* the step's query points of a
 term that is zero where it does not apply, as VIRDO's ``torch.where(...).mean()``:
 
     loss/sdf     k_sdf    * mean(on  * |sdf|)
-    loss/inter   k_inter  * mean(off * |clip(gt, +-0.3) - clip(sdf, +-0.3)|)
+    loss/inter   k_inter  * mean(off * |clip(gt, +-c) - clip(sdf, +-c)|), c = sdf_clip
     loss/normal  k_normal * mean(on  * (1 - cos(grad_x sdf, gt normal)))
 
 (VIRDO's gradient-norm term has weight 0 in its config and is left out.)
@@ -44,37 +47,14 @@ preset) the terms are VIRDO's exactly.
 
 from __future__ import annotations
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 
 from ssd_jax.chamfer import one_way
-from ssd_jax.virdo.config import VirdoConfig
-from ssd_jax.virdo.model import Params, VirdoNetworks
-
-
-@flax.struct.dataclass
-class SceneBatch:
-    """One scene's query points for one step; padded rows have ``mask`` False.
-
-    points (N, 3) float32, sdf (N,), normals (N, 3), mask (N,) bool;
-    scene_points () float32: the scene's number of real query points M;
-    contact (C, 3), contact_mask (C,) bool, force (3,);
-    object_index () int32; nominal_points (K, 3), nominal_mask (K,) bool: the
-    object's nominal on-surface points used by the correspondence loss.
-    """
-
-    points: jax.Array
-    sdf: jax.Array
-    normals: jax.Array
-    mask: jax.Array
-    scene_points: jax.Array
-    contact: jax.Array
-    contact_mask: jax.Array
-    force: jax.Array
-    object_index: jax.Array
-    nominal_points: jax.Array
-    nominal_mask: jax.Array
+from ssd_jax.virdo import model
+from ssd_jax.virdo.config import PretrainConfig, VirdoConfig
+from ssd_jax.virdo.data import SceneBatch
+from ssd_jax.virdo.model import Params
 
 
 def mean_square(tree) -> jax.Array:
@@ -84,7 +64,7 @@ def mean_square(tree) -> jax.Array:
     return total / sum(leaf.size for leaf in leaves)
 
 
-def value_and_point_gradient(function, points: jax.Array):
+def value_and_point_gradient(function, points: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(N,) values of a pointwise function and their gradients (N, 3) w.r.t. each point.
 
     ``function`` maps (N, 3) -> (N,) with each output depending on its own row
@@ -109,20 +89,20 @@ def _cosine(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
 
 
 def sdf_terms(
-    pred_sdf: jax.Array, gradients: jax.Array, batch: SceneBatch, config: VirdoConfig
+    pred_sdf: jax.Array, gradients: jax.Array, batch: SceneBatch, weights: PretrainConfig
 ) -> dict[str, jax.Array]:
-    """VIRDO's three SDF terms, weighted; see the module docstring."""
+    """VIRDO's three SDF terms, weighted: pred_sdf (N,), its gradients (N, 3) w.r.t. the points."""
     real = batch.mask.astype(pred_sdf.dtype)
     on = real * (batch.sdf == 0.0)
     off = real - on
     count = jnp.maximum(jnp.sum(real), 1.0)
-    clip = config.sdf_clip
+    clip = weights.sdf_clip
     inter = jnp.abs(jnp.clip(batch.sdf, -clip, clip) - jnp.clip(pred_sdf, -clip, clip))
     normal = 1.0 - _cosine(gradients, batch.normals)
     return {
-        "loss/sdf": config.k_sdf * jnp.sum(on * jnp.abs(pred_sdf)) / count,
-        "loss/inter": config.k_inter * jnp.sum(off * inter) / count,
-        "loss/normal": config.k_normal * jnp.sum(on * normal) / count,
+        "loss/sdf": weights.k_sdf * jnp.sum(on * jnp.abs(pred_sdf)) / count,
+        "loss/inter": weights.k_inter * jnp.sum(off * inter) / count,
+        "loss/normal": weights.k_normal * jnp.sum(on * normal) / count,
     }
 
 
@@ -132,42 +112,40 @@ def _total(stats: dict[str, jax.Array]) -> tuple[jax.Array, dict[str, jax.Array]
 
 
 def pretrain_loss(
-    trainable: Params, frozen: Params, batch: SceneBatch, networks: VirdoNetworks
+    trainable: Params, frozen: Params, batch: SceneBatch, config: VirdoConfig
 ) -> tuple[jax.Array, dict]:
     """Stage 1 on a nominal scene. trainable: {'object_codes', 'object_net'}; frozen unused."""
     del frozen
-    config = networks.config
+    weights = config.pretrain
     object_code = trainable["object_codes"][batch.object_index]
-    weights = networks.object_weights(trainable, object_code)
-    pred_sdf, gradients = value_and_point_gradient(
-        lambda x: networks.sdf(weights, x), batch.points
-    )
-    stats = sdf_terms(pred_sdf, gradients, batch, config)
-    stats["loss/hypo"] = config.k_hypo * mean_square(weights)
-    stats["loss/emb"] = config.k_emb * jnp.mean(object_code**2)
+    layers = model.object_weights(trainable, object_code)
+    pred_sdf, gradients = value_and_point_gradient(lambda x: model.sdf(layers, x), batch.points)
+    stats = sdf_terms(pred_sdf, gradients, batch, weights)
+    stats["loss/hypo"] = weights.k_hypo * mean_square(layers)
+    stats["loss/emb"] = weights.k_emb * jnp.mean(object_code**2)
     return _total(stats)
 
 
 def main_loss(
-    trainable: Params, frozen: Params, batch: SceneBatch, networks: VirdoNetworks
+    trainable: Params, frozen: Params, batch: SceneBatch, config: VirdoConfig
 ) -> tuple[jax.Array, dict]:
     """Stage 2 on a deformed scene. trainable: {'force_net', 'deform_net'};
     frozen: {'object_codes', 'object_net'} (no gradient reaches them)."""
-    config = networks.config
+    weights = config.pretrain
     frozen = jax.lax.stop_gradient(frozen)
     params = {**frozen, **trainable}
     object_code = frozen["object_codes"][batch.object_index]
-    force_code, contact_code = networks.force_code(
+    force_code, contact_code = model.force_code(
         params, batch.contact, batch.contact_mask, batch.force
     )
-    object_weights = networks.object_weights(params, object_code)
-    deform_weights = networks.deform_weights(params, force_code, object_code)
+    object_layers = model.object_weights(params, object_code)
+    deform_layers = model.deform_weights(params, force_code, object_code)
 
     (pred_sdf, displacement), pullback = jax.vjp(
-        lambda x: networks.deformed_sdf(object_weights, deform_weights, x), batch.points
+        lambda x: model.deformed_sdf(object_layers, deform_layers, x), batch.points
     )
     (gradients,) = pullback((jnp.ones_like(pred_sdf), jnp.zeros_like(displacement)))
-    stats = sdf_terms(pred_sdf, gradients, batch, config)
+    stats = sdf_terms(pred_sdf, gradients, batch, weights)
 
     real = batch.mask
     on = real & (batch.sdf == 0.0)
@@ -175,12 +153,12 @@ def main_loss(
     chamfer_sum = one_way(warped, batch.nominal_points, on, batch.nominal_mask) + one_way(
         batch.nominal_points, warped, batch.nominal_mask, on
     )
-    stats["loss/cd"] = config.k_cd * chamfer_sum
+    stats["loss/cd"] = config.main.k_cd * chamfer_sum
     sq_norm = jnp.sum(jnp.where(real[:, None], displacement**2, 0.0))
     sampled = jnp.maximum(jnp.sum(real.astype(sq_norm.dtype)), 1.0)
     stats["loss/disp"] = jnp.sqrt(jnp.maximum(sq_norm * batch.scene_points / sampled, 1e-12))
-    stats["loss/hypo"] = config.k_hypo * (mean_square(deform_weights) + mean_square(object_weights))
-    stats["loss/emb"] = config.k_emb * (
+    stats["loss/hypo"] = weights.k_hypo * (mean_square(deform_layers) + mean_square(object_layers))
+    stats["loss/emb"] = weights.k_emb * (
         jnp.mean(force_code**2) + jnp.mean(object_code**2) + jnp.mean(contact_code**2)
     )
     return _total(stats)

@@ -1,92 +1,123 @@
-"""VIRDO's two training stages on the shared training loop (``ssd_jax.training``).
+"""VIRDO's two training stages on the shared loop (``ssd_jax.training``), and the run on disk.
 
-Stage 1, ``pretrain``: Adam (lr 1e-4) on the object codes and the object SDF
-hyper-network, one nominal scene per step, ``pretrain_epochs`` epochs over the
-nominal scenes. As VIRDO's code does, the stage is validated every
-``pretrain_validate_every`` epochs by marching cubes and stops once the mean
-Chamfer of the nominal shapes falls below ``pretrain_stop_chamfer`` (when
-that is set).
+Stage 1, ``pretrain``: Adam (``config.pretrain.lr``, VIRDO 1e-4) on the object
+codes and the object SDF hyper-network, one nominal scene per step,
+``config.pretrain.epochs`` epochs over the nominal scenes. As VIRDO's code
+does, the stage is validated every ``validate_every`` epochs by marching
+cubes and stops once the mean Chamfer of the nominal shapes falls below
+``stop_chamfer`` (when that is set).
 
 Stage 2, ``main``: the object codes and the object SDF network are frozen
-(passed to the step as data, no gradient, no optimiser state); Adam (lr 5e-5)
-on the force encoder and the deformation hyper-network, one deformed scene
-per step, ``main_epochs`` epochs over the deformed scenes.
+(passed to the step as data, no gradient, no optimiser state); Adam
+(``config.main.lr``, VIRDO 5e-5) on the force encoder and the deformation
+hyper-network, one deformed scene per step, ``config.main.epochs`` epochs
+over the deformed scenes.
 
 Each stage is a run of ``ssd_jax.training.run_training`` in its own directory
 (``out_dir/pretrain``, ``out_dir/main``): config, orbax checkpoints, resume,
-JSONL log, progress bar, NaN stop and wall time come from there.
+JSONL log, progress bar, NaN stop and wall time come from there. A stage's
+``config.json`` is its identity record: its own config's fields, the seed,
+the object count and a fingerprint of the scenes it trains on, and
+``identity``, a hash of those; the main stage's record holds the pretraining
+identity too. So a pretraining run is resumed or reused whenever only
+main-stage or rendering settings change (copy ``pretrain/`` into another run
+folder and it is reused there), and any change to what stage 1 reads makes
+both stages new runs. ``out_dir/virdo_run.json``, written when both stages
+are done, holds the whole config, the trained object ids and the run's facts,
+so that ``load(out_dir)`` reads the run back without its dataset.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import json
 from pathlib import Path
+from typing import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
 from ssd_jax import training
 from ssd_jax.chamfer import one_way
-from ssd_jax.data import Dataset
+from ssd_jax.data import DataError, Dataset, Scene
+from ssd_jax.io import write_json
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
-from ssd_jax.virdo.config import VirdoConfig
+from ssd_jax.virdo import model
+from ssd_jax.virdo.config import RenderConfig, VirdoConfig, from_dict, to_dict
 from ssd_jax.virdo.data import pack, scene_batch
 from ssd_jax.virdo.loss import main_loss, pretrain_loss
-from ssd_jax.virdo.model import VirdoNetworks, parameter_counts
-from ssd_jax.virdo.render import render_nominal
+from ssd_jax.virdo.reconstruct import render_nominal
 
 PRETRAIN_PARTS = ("object_codes", "object_net")
 MAIN_PARTS = ("force_net", "deform_net")
+PRETRAIN_DIR = "pretrain"
+MAIN_DIR = "main"
+RUN_FILE = "virdo_run.json"
 EARLY_STOP_FILE = "early_stop.json"
 VALIDATION_POINTS = 5600  # VIRDO's validation_3d compares 5,600 mesh vertices with 5,600 GT points
 
 
-def _check_training_set(train: Dataset) -> None:
+def check_training_set(train: Dataset) -> None:
+    """Refuses a training set VIRDO cannot learn from: no scenes, or an object without its nominal
+    scene (stage 2 warps each deformed shape onto its object's nominal one)."""
+    if len(train) == 0:
+        raise DataError("VIRDO: the training set has no scenes")
     for object_id in train.object_ids:
         if not any(s.object_id == object_id and s.is_nominal for s in train.scenes):
-            raise ValueError(
+            raise DataError(
                 f"VIRDO needs the nominal shape of every object it trains on: object {object_id} "
                 "has deformed scenes in the training set but no nominal scene"
             )
 
 
-# Fields that stage 1 never reads: a pretraining run stays valid (and is resumed or reused)
-# when only these change. The main-stage networks are drawn after the object networks, so
-# their sizes do not change the object networks' initial values either.
-MAIN_STAGE_FIELDS = (
-    "contact_code_size", "force_code_size", "deform_hidden", "deform_hidden_layers", "k_cd",
-    "main_epochs", "main_lr", "mesh_resolution", "render_chunk", "keep_largest_component",
-    "narrow_band", "preset",
-)
+def scenes_fingerprint(scenes: Sequence[Scene]) -> str:
+    """A short hash of the scenes' keys and every array the training reads."""
+    digest = hashlib.sha256()
+    for scene in scenes:
+        digest.update(repr(scene.key).encode())
+        for array in (scene.points, scene.sdf, scene.normals, scene.contact, scene.force):
+            digest.update(np.ascontiguousarray(array, np.float32).tobytes())
+    return digest.hexdigest()[:16]
 
 
-def _run_config(config: VirdoConfig, stage: str, seed: int, scenes) -> dict:
-    """What makes a stage's run: the config (for stage 1, without MAIN_STAGE_FIELDS), the
-    stage, the seed and the scenes trained on."""
-    fields = dataclasses.asdict(config)
-    if stage == "pretrain":
-        fields = {k: v for k, v in fields.items() if k not in MAIN_STAGE_FIELDS}
-    return {
-        **fields,
-        "stage": stage,
-        "seed": seed,
-        "scenes": [[s.object_id, s.deform_id] for s in scenes],
-    }
+def _with_identity(record: dict) -> dict:
+    """``record`` plus ``identity``: a hash of its JSON form."""
+    text = json.dumps(record, sort_keys=True)
+    return {**record, "identity": hashlib.sha256(text.encode()).hexdigest()[:16]}
 
 
-def validation_chamfer(
-    networks: VirdoNetworks, params, nominal_scenes, resolution: int, seed: int
-) -> list[float]:
+def pretrain_record(config: VirdoConfig, nominal_scenes: Sequence[Scene], num_objects: int) -> dict:
+    """Stage 1's identity record: its config's fields, the seed, the object count, the scenes."""
+    return _with_identity({
+        **dataclasses.asdict(config.pretrain), "stage": PRETRAIN_DIR, "seed": config.seed,
+        "num_objects": num_objects, "scenes": scenes_fingerprint(nominal_scenes),
+    })
+
+
+def main_record(config: VirdoConfig, pretrain_identity: str,
+                deformed_scenes: Sequence[Scene]) -> dict:
+    """Stage 2's identity record: its config's fields, the pretraining identity, the seed and
+    the scenes (the nominal ones are in the pretraining identity)."""
+    return _with_identity({
+        **dataclasses.asdict(config.main), "stage": MAIN_DIR,
+        "seed": config.seed, "pretrain_identity": pretrain_identity,
+        "scenes": scenes_fingerprint(deformed_scenes),
+    })
+
+
+def validation_chamfer(params: model.Params, config: VirdoConfig,
+                       nominal_scenes: Sequence[Scene]) -> list[float]:
     """VIRDO's pretraining check per nominal scene: pytorch3d-convention Chamfer (sum of both
-    one-way means) between 5,600 random mesh vertices and 5,600 random GT on-surface points;
-    inf where marching cubes finds no surface."""
-    rng = np.random.default_rng(seed)
+    one-way means) between 5,600 random mesh vertices and 5,600 random GT on-surface points,
+    on the dense ``validate_resolution`` grid; inf where marching cubes finds no surface."""
+    rng = np.random.default_rng(config.seed)
+    grid = RenderConfig(resolution=config.pretrain.validate_resolution, chunk=config.render.chunk)
     values = []
     for scene in nominal_scenes:
-        mesh = render_nominal(networks, params, scene.object_id, resolution, networks.config.render_chunk)
+        mesh = render_nominal(params, scene.object_id, grid)
         if isinstance(mesh, ReconstructionFailure):
             values.append(float("inf"))
             continue
@@ -99,145 +130,193 @@ def validation_chamfer(
     return values
 
 
-def pretrain_step(networks: VirdoNetworks):
+@functools.lru_cache(maxsize=4)
+def pretrain_step(config: VirdoConfig):
     """(jitted step, optimiser) of stage 1; the step's batch is {"data": pack(nominal
     scenes), "index": int32 scene row} and its trainable pytree the PRETRAIN_PARTS."""
-    config = networks.config
-    optimizer = optax.adam(config.pretrain_lr)
+    optimizer = optax.adam(config.pretrain.lr)
 
     def loss_fn(trainable, batch, rng):
-        scene = scene_batch(batch["data"], None, batch["index"], rng, config.points_per_step)
-        return pretrain_loss(trainable, {}, scene, networks)
+        scene = scene_batch(batch["data"], None, batch["index"], rng,
+                            config.pretrain.points_per_step)
+        return pretrain_loss(trainable, {}, scene, config)
 
     return training.make_train_step(loss_fn, optimizer), optimizer
 
 
-def main_step(networks: VirdoNetworks):
+@functools.lru_cache(maxsize=4)
+def main_step(config: VirdoConfig):
     """(jitted step, optimiser) of stage 2; the step's batch is {"data": pack(deformed
     scenes, nominal rows), "nominal": pack(nominal scenes), "frozen": the trained
     PRETRAIN_PARTS, "index": int32 scene row} and its trainable pytree the MAIN_PARTS."""
-    config = networks.config
-    optimizer = optax.adam(config.main_lr)
+    optimizer = optax.adam(config.main.lr)
 
     def loss_fn(trainable, batch, rng):
-        scene = scene_batch(batch["data"], batch["nominal"], batch["index"], rng, config.points_per_step)
-        return main_loss(trainable, batch["frozen"], scene, networks)
+        scene = scene_batch(batch["data"], batch["nominal"], batch["index"], rng,
+                            config.main.points_per_step)
+        return main_loss(trainable, batch["frozen"], scene, config)
 
     return training.make_train_step(loss_fn, optimizer), optimizer
 
 
-def _pretrain(networks, params, nominal_scenes, run_dir: Path, seed, fresh, progress):
-    """Stage 1; returns (trained {'object_codes', 'object_net'}, train seconds, epochs done)."""
-    config = networks.config
+def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run_dir: Path,
+              fresh: bool, progress: bool):
+    """Stage 1; returns (trained {'object_codes', 'object_net'}, record, train seconds, epochs)."""
+    stage = config.pretrain
     packed = pack(nominal_scenes)
     per_epoch = packed.num_scenes
-    step_fn, optimizer = pretrain_step(networks)
-    state = training.create_state({k: params[k] for k in PRETRAIN_PARTS}, optimizer, seed)
-    run_config = _run_config(config, "pretrain", seed, nominal_scenes)
+    step_fn, optimizer = pretrain_step(config)
+    state = training.create_state({k: params[k] for k in PRETRAIN_PARTS}, optimizer, config.seed)
+    record = pretrain_record(config, nominal_scenes, num_objects)
     stop_path = run_dir / EARLY_STOP_FILE
     if fresh:
         stop_path.unlink(missing_ok=True)
-    if stop_path.exists():
+    total_epochs = stage.epochs
+    if stop_path.exists():  # a run that stopped early stays stopped
         total_epochs = json.loads(stop_path.read_text())["epochs"]
-    else:
-        total_epochs = config.pretrain_epochs
-    check_every = config.pretrain_validate_every if config.pretrain_stop_chamfer is not None else None
+    check_every = stage.validate_every if stage.stop_chamfer is not None else None
     epochs_done = 0
-    result = None
     while True:
-        target = total_epochs if check_every is None else min(total_epochs, epochs_done + check_every)
+        target = total_epochs
+        if check_every is not None:
+            target = min(total_epochs, epochs_done + check_every)
         result = training.run_training(
             state, step_fn, lambda step: {"data": packed, "index": jnp.int32(step % per_epoch)},
-            target * per_epoch, run_dir, run_config, steps_per_epoch=per_epoch,
-            checkpoint_every=config.checkpoint_every, log_every=config.log_every * per_epoch,
-            resume=not (fresh and epochs_done == 0), progress=progress, description="virdo pretrain",
+            target * per_epoch, run_dir, record, steps_per_epoch=per_epoch,
+            checkpoint_every=stage.checkpoint_every, log_every=stage.log_every * per_epoch,
+            resume=not (fresh and epochs_done == 0), progress=progress,
+            description="virdo pretrain",
         )
         state = result.state
         epochs_done = result.steps // per_epoch
         if epochs_done >= total_epochs or check_every is None:
             break
-        cds = validation_chamfer(
-            networks, {**params, **state.params}, nominal_scenes,
-            config.pretrain_validate_resolution, seed,
-        )
+        cds = validation_chamfer({**params, **state.params}, config, nominal_scenes)
         with (run_dir / "validation.jsonl").open("a") as log:
             log.write(json.dumps({"epoch": epochs_done, "chamfer_sum": cds}) + "\n")
-        if float(np.mean(cds)) < config.pretrain_stop_chamfer:
+        if float(np.mean(cds)) < stage.stop_chamfer:
             stop_path.write_text(json.dumps({"epochs": epochs_done, "chamfer_sum": cds}) + "\n")
             break
-    return state.params, result.train_seconds, epochs_done
+    return state.params, record, result.train_seconds, epochs_done
 
 
-def _main_train(networks, params, nominal_scenes, deformed_scenes, run_dir, seed, fresh, progress):
-    """Stage 2; returns (trained {'force_net', 'deform_net'}, train seconds, epochs done)."""
-    config = networks.config
+def _main_train(config: VirdoConfig, params, pretrain_identity: str, nominal_scenes,
+                deformed_scenes, run_dir: Path, fresh: bool, progress: bool):
+    """Stage 2; returns (trained {'force_net', 'deform_net'}, record, train seconds, epochs)."""
+    stage = config.main
     row_of_object = {s.object_id: i for i, s in enumerate(nominal_scenes)}
     nominal = pack(nominal_scenes)
     packed = pack(deformed_scenes, [row_of_object[s.object_id] for s in deformed_scenes])
     per_epoch = packed.num_scenes
     frozen = {k: params[k] for k in PRETRAIN_PARTS}
-    step_fn, optimizer = main_step(networks)
-    state = training.create_state({k: params[k] for k in MAIN_PARTS}, optimizer, seed + 1)
+    step_fn, optimizer = main_step(config)
+    state = training.create_state({k: params[k] for k in MAIN_PARTS}, optimizer, config.seed + 1)
+    record = main_record(config, pretrain_identity, deformed_scenes)
     result = training.run_training(
         state, step_fn,
         lambda step: {"data": packed, "nominal": nominal, "frozen": frozen,
                       "index": jnp.int32(step % per_epoch)},
-        config.main_epochs * per_epoch, run_dir, _run_config(config, "main", seed, deformed_scenes),
-        steps_per_epoch=per_epoch, checkpoint_every=config.checkpoint_every,
-        log_every=config.log_every * per_epoch, resume=not fresh, progress=progress,
-        description="virdo main",
+        stage.epochs * per_epoch, run_dir, record, steps_per_epoch=per_epoch,
+        checkpoint_every=stage.checkpoint_every, log_every=stage.log_every * per_epoch,
+        resume=not fresh, progress=progress, description="virdo main",
     )
-    return result.state.params, result.train_seconds, result.steps // per_epoch
+    return result.state.params, record, result.train_seconds, result.steps // per_epoch
 
 
-def fit(
-    train: Dataset,
-    out_dir: str | Path,
-    config: VirdoConfig,
-    seed: int = 0,
-    fresh: bool = False,
-    progress: bool = True,
-) -> TrainedModel:
-    """Both stages on ``train``; resumes (or reuses) the runs in ``out_dir`` unless ``fresh``."""
-    _check_training_set(train)
+def fit(train: Dataset, out_dir: str | Path, config: VirdoConfig, fresh: bool = False,
+        progress: bool = True) -> TrainedModel:
+    """Both stages on ``train``; resumes (or reuses) the runs in ``out_dir`` unless ``fresh``.
+
+    With no deformed scene, or ``config.main.epochs == 0``, stage 2 is skipped
+    and the force and deformation networks keep their initial values.
+    """
+    check_training_set(train)
     out_dir = Path(out_dir)
-    networks = VirdoNetworks(config)
-    num_objects = max(train.object_ids) + 1
-    counts = parameter_counts(config, num_objects)
-    print(
-        "VIRDO parameters: "
-        + ", ".join(f"{part} {count:,}" for part, count in counts.items() if part != "total")
-        + f"; total {counts['total']:,} ({counts['total'] / 1e6:.2f}M)"
-    )
-    params = networks.init(seed, num_objects)
+    num_objects = train.num_objects
+    counts = model.parameter_counts(config, num_objects)
+    if progress:
+        print(
+            "VIRDO parameters: "
+            + ", ".join(f"{part} {count:,}" for part, count in counts.items() if part != "total")
+            + f"; total {counts['total']:,} ({counts['total'] / 1e6:.2f}M)", flush=True,
+        )
+    params = model.fresh_params(config, num_objects)
     nominal_scenes = [s for s in train.scenes if s.is_nominal]
     deformed_scenes = [s for s in train.scenes if not s.is_nominal]
-    shape_params, pretrain_seconds, pretrain_epochs = _pretrain(
-        networks, params, nominal_scenes, out_dir / "pretrain", seed, fresh, progress
+    shape_params, pretrain, pretrain_seconds, pretrain_epochs = _pretrain(
+        config, params, nominal_scenes, num_objects, out_dir / PRETRAIN_DIR, fresh, progress
     )
     params = {**params, **shape_params}
-    main_seconds, main_epochs = 0.0, 0
-    if deformed_scenes and config.main_epochs > 0:
-        main_params, main_seconds, main_epochs = _main_train(
-            networks, params, nominal_scenes, deformed_scenes, out_dir / "main", seed, fresh, progress
+    main_identity, main_seconds, main_epochs = None, 0.0, 0
+    if deformed_scenes and config.main.epochs > 0:
+        main_params, main, main_seconds, main_epochs = _main_train(
+            config, params, pretrain["identity"], nominal_scenes, deformed_scenes,
+            out_dir / MAIN_DIR, fresh, progress,
         )
         params = {**params, **main_params}
+        main_identity = main["identity"]
     summary = {
+        "config": to_dict(config),
+        "num_objects": num_objects,
+        "object_ids": list(train.object_ids),
         "params": counts,
+        "pretrain_identity": pretrain["identity"],
+        "main_identity": main_identity,
         "pretrain_epochs": pretrain_epochs,
         "main_epochs": main_epochs,
         "pretrain_seconds": pretrain_seconds,
         "main_seconds": main_seconds,
-        "points_per_step": config.points_per_step,
-        "preset": config.preset,
     }
-    (out_dir / "virdo_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(summary, out_dir / RUN_FILE)
+    return trained_model(params, config, summary, out_dir)
+
+
+def _restore_stage(run_dir: Path, identity: str, params, optimizer, seed: int) -> dict:
+    """The final parameters of a stage's run whose record has ``identity``."""
+    record = training.load_saved_config(run_dir)
+    if record.get("identity") != identity:
+        raise ValueError(
+            f"{run_dir}: holds stage run {record.get('identity')}, not the {identity} that "
+            f"{RUN_FILE} names (was it retrained with other settings?)"
+        )
+    template = training.create_state(params, optimizer, seed)
+    restored = training.restore_latest(run_dir, template)
+    if restored is None:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint")
+    return restored[0].params
+
+
+def load(run_dir: str | Path) -> TrainedModel:
+    """A finished VIRDO run read back from ``run_dir`` (no dataset needed)."""
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: missing (not a finished VIRDO run)")
+    summary = json.loads(path.read_text())
+    config = from_dict(summary["config"])
+    params = model.fresh_params(config, int(summary["num_objects"]))
+    params.update(_restore_stage(
+        run_dir / PRETRAIN_DIR, summary["pretrain_identity"],
+        {k: params[k] for k in PRETRAIN_PARTS}, pretrain_step(config)[1], config.seed,
+    ))
+    if summary["main_identity"] is not None:
+        params.update(_restore_stage(
+            run_dir / MAIN_DIR, summary["main_identity"],
+            {k: params[k] for k in MAIN_PARTS}, main_step(config)[1], config.seed + 1,
+        ))
+    return trained_model(params, config, summary, run_dir)
+
+
+def trained_model(params: model.Params, config: VirdoConfig, summary: dict,
+                  out_dir: Path) -> TrainedModel:
+    """The method contract's view of a run (``summary``: the ``RUN_FILE`` document)."""
     return TrainedModel(
         method="virdo",
         params=params,
         config=config,
-        num_params=counts["total"],
-        train_seconds=pretrain_seconds + main_seconds,
-        epochs=pretrain_epochs + main_epochs,
+        num_params=int(summary["params"]["total"]),
+        train_seconds=float(summary["pretrain_seconds"] + summary["main_seconds"]),
+        epochs=int(summary["pretrain_epochs"] + summary["main_epochs"]),
         out_dir=str(out_dir),
+        extras={"trained_objects": frozenset(summary["object_ids"])},
     )

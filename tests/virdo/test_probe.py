@@ -44,7 +44,8 @@ def test_the_cli_records_every_object_and_scores_or_fails_each_mesh(tmp_path, ca
                       "--every", "1", "--out", str(out), "--quiet"])
     document = json.loads((out / "metrics.json").read_text())
     assert [r["epoch"] for r in document["records"]] == [1, 2]
-    assert document["config"]["k_sdf"] == 3e3
+    assert document["config"]["k_sdf"] == 3e3 and document["config"]["epochs"] == 2
+    assert document["render"]["resolution"] == 24
     for record in document["records"]:
         assert set(record["objects"]) == {"0", "1"}
     assert set(document["meshes"]) == {"0", "1"}
@@ -52,5 +53,11 @@ def test_the_cli_records_every_object_and_scores_or_fails_each_mesh(tmp_path, ca
         assert ("cd" in score) != ("failure" in score)
     assert "wrote" in capsys.readouterr().out
     assert document["experiment"] == "virdo_probe"
+
+
+def test_the_report_lists_a_probe(tmp_path):
+    data = save(make_dataset(num_objects=1, num_deformations=1), tmp_path / "spheres.npz")
+    virdo_probe.main(["--data", str(data), "--preset", "smoke", "--k-sdf", "3e3", "--epochs", "1",
+                      "--every", "1", "--out", str(tmp_path / "probe"), "--quiet"])
     # The report lists the probe, and a folder holding only a probe still makes a report.
-    assert "| `probe` | 3000 | 2 | " in report.build_report(tmp_path)
+    assert "| `probe` | 3000 | 1 | " in report.build_report(tmp_path)

@@ -5,7 +5,6 @@ exact sdf and normals, so a fitted SDF's marching-cubes mesh is compared with
 the analytic sphere, never with the code's own output.
 """
 
-import dataclasses
 import json
 import shutil
 
@@ -17,26 +16,29 @@ import trimesh
 
 from ssd_jax import training, virdo
 from ssd_jax.chamfer import chamfer_distance
-from ssd_jax.data import Dataset
+from ssd_jax.data import DataError, Dataset
 from ssd_jax.methods import ReconstructionFailure
+from ssd_jax.virdo import model
 from ssd_jax.virdo.data import pack
-from ssd_jax.virdo.model import VirdoNetworks
-from ssd_jax.virdo.render import render_nominal
-from ssd_jax.virdo.train import MAIN_PARTS, PRETRAIN_PARTS, main_step, pretrain_step
+from ssd_jax.virdo.reconstruct import render_nominal
+from ssd_jax.virdo.train import MAIN_PARTS, PRETRAIN_PARTS, RUN_FILE, main_step, pretrain_step
 from tests.helpers import make_dataset, make_sphere_scene, sphere_points
 
-SMOKE = virdo.configs.get("smoke")
+SMOKE = virdo.configs.preset("smoke")
 RADIUS = 0.4  # object 0's sphere in tests.helpers, centred at the origin
 COMPARISON_POINTS = 8000
 
 # Stage 1 at VIRDO's own learning rate (1e-4) and loss weights, narrow networks, every query
 # point in every step. On a 32^3 grid the exact SDF |x| - 0.4 meshes to a Chamfer of ~9e-5
-# against the sphere; fits of this schedule (seeds 0-3) give 3e-4 to 6e-4 with a mean vertex
-# radius 0.385-0.39 and no vertex farther than 0.05 from the sphere. A mesh off by a radius
+# against the sphere; fits of this schedule (seeds 0-3) give 1.9e-4 to 5.4e-4 with a mean vertex
+# radius 0.386-0.394 and no vertex farther than 0.05 from the sphere. A mesh off by a radius
 # error e has Chamfer ~e^2, so the bound 1e-3 allows a surface error of about 0.03.
-SPHERE_FIT = dataclasses.replace(
-    SMOKE, sdf_hidden=32, hyper_hidden=16, pretrain_lr=1e-4, pretrain_epochs=1500, main_epochs=0,
-    points_per_step=None, mesh_resolution=32, checkpoint_every=1500, log_every=100,
+SPHERE_FIT = virdo.configs.preset(
+    "smoke",
+    pretrain={"sdf_hidden": 32, "hyper_hidden": 16, "lr": 1e-4, "epochs": 1500,
+              "points_per_step": None, "checkpoint_every": 1500, "log_every": 100},
+    main={"epochs": 0},
+    render={"resolution": 32},
 )
 CHAMFER_BOUND = 1e-3
 MEAN_RADIUS_TOLERANCE = 0.03
@@ -80,21 +82,17 @@ def test_pretrained_sphere_sdf_has_its_zero_level_set_on_the_sphere(tmp_path):
     # 2,048 off-surface points put ~90 of them inside the sphere; with far fewer the interior is
     # barely constrained and the fit can grow a spurious inner surface.
     scene = sphere_scene(num_surface=256, num_off=2048)
-    model = virdo.fit(Dataset((scene,)), tmp_path, SPHERE_FIT, seed=0, progress=False)
-    assert model.epochs == SPHERE_FIT.pretrain_epochs
+    fitted = virdo.fit(Dataset((scene,)), tmp_path, SPHERE_FIT, progress=False)
+    assert fitted.epochs == SPHERE_FIT.pretrain.epochs
 
-    (mesh,) = virdo.reconstruct(model, [scene])
+    (mesh,) = virdo.reconstruct(fitted, [scene])
     assert not isinstance(mesh, ReconstructionFailure), mesh.reason
     radii = np.linalg.norm(mesh.vertices, axis=1)
     assert chamfer_to_sphere(mesh) < CHAMFER_BOUND
     assert abs(radii.mean() - RADIUS) < MEAN_RADIUS_TOLERANCE
     assert np.abs(radii - RADIUS).max() < MAX_RADIAL_ERROR
 
-    networks = VirdoNetworks(SPHERE_FIT)
-    fresh = networks.init(0, num_objects=1)
-    untrained = render_nominal(
-        networks, fresh, 0, SPHERE_FIT.mesh_resolution, SPHERE_FIT.render_chunk
-    )
+    untrained = render_nominal(model.fresh_params(SPHERE_FIT, 1), 0, SPHERE_FIT.render)
     # The fresh network's SDF is a near-constant ~1e-3: no surface at all, or a far one.
     assert (
         isinstance(untrained, ReconstructionFailure)
@@ -103,10 +101,9 @@ def test_pretrained_sphere_sdf_has_its_zero_level_set_on_the_sphere(tmp_path):
 
 
 def test_a_pretrain_step_lowers_the_loss():
-    config = dataclasses.replace(SMOKE, points_per_step=None)  # all points: one loss every step
-    networks = VirdoNetworks(config)
-    params = networks.init(0, num_objects=1)
-    step_fn, optimizer = pretrain_step(networks)
+    config = virdo.configs.preset("smoke", pretrain={"points_per_step": None})  # one loss a step
+    params = model.fresh_params(config, num_objects=1)
+    step_fn, optimizer = pretrain_step(config)
     initial = copy_tree({k: params[k] for k in PRETRAIN_PARTS})
     state = training.create_state(jax.tree_util.tree_map(jnp.asarray, initial), optimizer, seed=0)
     batch = {"data": pack([sphere_scene(num_surface=32, num_off=32)]), "index": jnp.int32(0)}
@@ -120,13 +117,12 @@ def test_a_pretrain_step_lowers_the_loss():
 
 def test_a_main_step_lowers_the_loss_of_the_force_and_deformation_nets():
     """Stage 2 trains the MAIN_PARTS; the shape net (a fresh one) is frozen data of the step."""
-    config = dataclasses.replace(SMOKE, points_per_step=None)
-    networks = VirdoNetworks(config)
-    params = networks.init(0, num_objects=1)
+    config = virdo.configs.preset("smoke", main={"points_per_step": None})
+    params = model.fresh_params(config, num_objects=1)
     rng = np.random.default_rng(0)
     nominal = make_sphere_scene(0, None, np.zeros(3), rng, num_surface=32, num_off=32)
     deformed = make_sphere_scene(0, 0, np.array([0.0, 2.0, 0.0]), rng, num_surface=32, num_off=32)
-    step_fn, optimizer = main_step(networks)
+    step_fn, optimizer = main_step(config)
     initial = copy_tree({k: params[k] for k in MAIN_PARTS})
     state = training.create_state(jax.tree_util.tree_map(jnp.asarray, initial), optimizer, seed=1)
     batch = {
@@ -143,42 +139,67 @@ def test_a_main_step_lowers_the_loss_of_the_force_and_deformation_nets():
         assert any_leaf_changed(initial[part], state.params[part]), part
 
 
-def test_fit_writes_both_stages_and_a_refit_reuses_them(tmp_path):
+def test_fit_writes_both_stages_a_refit_reuses_them_and_load_reads_them_back(tmp_path):
     dataset = make_dataset(num_objects=2, num_deformations=2)
-    model = virdo.fit(dataset, tmp_path, "smoke", progress=False)
+    fitted = virdo.fit(dataset, tmp_path, "smoke", progress=False)
     stages = ("pretrain", "main")
     for stage in stages:
         assert (tmp_path / stage / training.CONFIG_FILE).exists()
         assert (tmp_path / stage / training.CHECKPOINT_DIR).is_dir()
-    summary = json.loads((tmp_path / "virdo_summary.json").read_text())
-    assert summary["pretrain_epochs"] == SMOKE.pretrain_epochs
-    assert summary["main_epochs"] == SMOKE.main_epochs
-    assert model.epochs == SMOKE.epochs
+    summary = json.loads((tmp_path / RUN_FILE).read_text())
+    assert summary["pretrain_epochs"] == SMOKE.pretrain.epochs
+    assert summary["main_epochs"] == SMOKE.main.epochs
+    assert summary["object_ids"] == [0, 1] and summary["config"]["preset"] == "smoke"
+    assert fitted.epochs == SMOKE.epochs
+    assert fitted.num_params == model.parameter_counts(SMOKE, 2)["total"]
     logs = {stage: (tmp_path / stage / training.LOG_FILE).read_text() for stage in stages}
     # one line per epoch: 2 nominal scenes per pretraining epoch, 4 deformed per main epoch
     assert [json.loads(line)["step"] for line in logs["pretrain"].splitlines()] == [2, 4]
     assert [json.loads(line)["step"] for line in logs["main"].splitlines()] == [4]
 
     again = virdo.fit(dataset, tmp_path, "smoke", progress=False)
-    assert again.train_seconds == model.train_seconds
+    assert again.train_seconds == fitted.train_seconds
     for stage, log in logs.items():
         assert (tmp_path / stage / training.LOG_FILE).read_text() == log, stage
-    assert not any_leaf_changed(model.params, again.params)
+    assert not any_leaf_changed(fitted.params, again.params)
+
+    loaded = virdo.load(tmp_path)
+    assert loaded.config == fitted.config
+    assert (loaded.epochs, loaded.num_params, loaded.train_seconds) == (
+        fitted.epochs, fitted.num_params, fitted.train_seconds)
+    assert loaded.extras == fitted.extras
+    assert not any_leaf_changed(fitted.params, loaded.params)
 
 
 def test_a_pretraining_run_is_reused_when_only_main_stage_settings_change(tmp_path):
     dataset = make_dataset(num_objects=2, num_deformations=2)
-    model = virdo.fit(dataset, tmp_path, SMOKE, progress=False)
+    fitted = virdo.fit(dataset, tmp_path, SMOKE, progress=False)
     pretrain_log = (tmp_path / "pretrain" / training.LOG_FILE).read_text()
     shutil.rmtree(tmp_path / "main")
 
-    longer_main = dataclasses.replace(SMOKE, main_epochs=2, main_lr=1e-4, mesh_resolution=16)
+    longer_main = virdo.configs.preset("smoke", main={"epochs": 2, "lr": 1e-4},
+                                       render={"resolution": 16})
     again = virdo.fit(dataset, tmp_path, longer_main, progress=False)
     assert (tmp_path / "pretrain" / training.LOG_FILE).read_text() == pretrain_log
     for part in PRETRAIN_PARTS:
-        assert not any_leaf_changed(model.params[part], again.params[part]), part
+        assert not any_leaf_changed(fitted.params[part], again.params[part]), part
     main_log = (tmp_path / "main" / training.LOG_FILE).read_text().splitlines()
     assert [json.loads(line)["epoch"] for line in main_log] == [1, 2]
 
+    other_weight = virdo.configs.preset("smoke", pretrain={"k_sdf": 1.0}, main={"epochs": 2})
     with pytest.raises(training.RunMismatchError, match="k_sdf"):
-        virdo.fit(dataset, tmp_path, dataclasses.replace(longer_main, k_sdf=1.0), progress=False)
+        virdo.fit(dataset, tmp_path, other_weight, progress=False)
+    with pytest.raises(training.RunMismatchError, match="seed"):
+        virdo.fit(dataset, tmp_path, "smoke", seed=1, progress=False)
+
+
+def test_every_trained_object_needs_its_nominal_scene(tmp_path):
+    dataset = make_dataset(num_objects=2, num_deformations=1)
+    without = dataset.select(lambda s: not (s.object_id == 1 and s.is_nominal))
+    with pytest.raises(DataError, match="object 1 .* no nominal scene"):
+        virdo.fit(without, tmp_path, "smoke", progress=False)
+
+
+def test_load_refuses_an_unfinished_run(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a finished VIRDO run"):
+        virdo.load(tmp_path)

@@ -1,0 +1,1 @@
+"""Tests of the VIRDO baseline (``ssd_jax.virdo``) and its probe."""
