@@ -35,8 +35,8 @@ from ssd_jax import render
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.virdo import config as virdo_config
-from ssd_jax.virdo import marching
-from ssd_jax.virdo.model import VirdoNetworks
+from ssd_jax.virdo import model as virdo_model
+from ssd_jax.virdo.reconstruct import evaluate_on_grid as virdo_evaluate_on_grid
 
 SSD_VERTEX_COUNTS = (2_500, 10_000, 40_000)
 VIRDO_RESOLUTIONS = (256, 128)
@@ -141,24 +141,28 @@ def slab_sdf_grid(resolution: int) -> np.ndarray:
 
 def bench_virdo(preset: str, resolutions, repeats: int) -> list[dict]:
     """VIRDO dense grid evaluation of the deformed SDF + marching cubes, per resolution."""
-    config = virdo_config.get(preset)
-    networks = VirdoNetworks(config)
-    params = networks.init(0, num_objects=6)
-    object_weights = jax.jit(networks.object_weights)(params, params["object_codes"][0])
-    force_code, _ = jax.jit(networks.force_code)(
+    config = virdo_config.preset(preset)
+    params = virdo_model.fresh_params(config, num_objects=6)
+    object_weights = jax.jit(virdo_model.object_weights)(params, params["object_codes"][0])
+    force_code, _ = jax.jit(virdo_model.force_code)(
         params, jnp.zeros((64, 3)), jnp.ones(64, bool), jnp.ones(3)
     )
-    deform_weights = jax.jit(networks.deform_weights)(params, force_code, params["object_codes"][0])
-    deformed = jax.jit(lambda points: networks.deformed_sdf(object_weights, deform_weights, points)[0])
+    deform_weights = jax.jit(virdo_model.deform_weights)(
+        params, force_code, params["object_codes"][0]
+    )
+    deformed = jax.jit(
+        lambda points: virdo_model.deformed_sdf(object_weights, deform_weights, points)[0]
+    )
+    chunk = config.render.chunk
     rows = []
     for resolution in resolutions:
-        marching.evaluate_on_grid(deformed, resolution, config.render_chunk)  # compile
+        virdo_evaluate_on_grid(deformed, resolution, chunk)  # compile
         grid_seconds, cubes_seconds = [], []
         slab = slab_sdf_grid(resolution)
         spacing = (2.0 / (resolution - 1),) * 3
         for _ in range(repeats):
             start = time.perf_counter()
-            marching.evaluate_on_grid(deformed, resolution, config.render_chunk)
+            virdo_evaluate_on_grid(deformed, resolution, chunk)
             grid_seconds.append(time.perf_counter() - start)
             start = time.perf_counter()
             measure.marching_cubes(slab, level=0.0, spacing=spacing)

@@ -46,8 +46,9 @@ from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import train as ssd_train
 from ssd_jax.virdo import config as virdo_config
 from ssd_jax.virdo import data as virdo_data
+from ssd_jax.virdo import model as virdo_model
 from ssd_jax.virdo import train as virdo_train
-from ssd_jax.virdo.model import VirdoNetworks
+from ssd_jax.virdo.config import VirdoConfig
 
 
 def time_steps(step_fn, state, batch_of_step, repeats: int, warmup: int = 2) -> dict:
@@ -143,12 +144,12 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     }
 
 
-def _virdo_stage(networks: VirdoNetworks, params: dict, nominal, deformed, repeats: int) -> dict:
+def _virdo_stage(config: VirdoConfig, params: dict, nominal, deformed, repeats: int) -> dict:
     """Median step times (ms) of VIRDO's stage 1 and stage 2 for one config."""
     packed_nominal = virdo_data.pack(nominal)
     row_of_object = {s.object_id: i for i, s in enumerate(nominal)}
     packed_deformed = virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed])
-    pre_step, pre_optimizer = virdo_train.pretrain_step(networks)
+    pre_step, pre_optimizer = virdo_train.pretrain_step(config)
     pre_state = training.create_state(  # a copy: the step donates it, stage 2 needs the original
         jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in virdo_train.PRETRAIN_PARTS}),
         pre_optimizer, 0,
@@ -159,7 +160,7 @@ def _virdo_stage(networks: VirdoNetworks, params: dict, nominal, deformed, repea
         repeats,
     )
     frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
-    main_fn, main_optimizer = virdo_train.main_step(networks)
+    main_fn, main_optimizer = virdo_train.main_step(config)
     main_state = training.create_state(
         {k: params[k] for k in virdo_train.MAIN_PARTS}, main_optimizer, 1
     )
@@ -179,21 +180,22 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
     deformed = [s for s in dataset.scenes if not s.is_nominal]
     rows = {}
     for name, count in ((preset, repeats), (paper_preset, paper_repeats)):
-        config = virdo_config.get(name)
-        networks = VirdoNetworks(config)
-        params = networks.init(0, dataset.num_objects)
-        times = _virdo_stage(networks, params, nominal, deformed, count)
-        points = config.points_per_step or int(np.median([len(s.points) for s in dataset.scenes]))
+        config = virdo_config.preset(name)
+        params = virdo_model.fresh_params(config, dataset.num_objects)
+        times = _virdo_stage(config, params, nominal, deformed, count)
+        points = config.main.points_per_step or int(
+            np.median([len(s.points) for s in dataset.scenes])
+        )
         rows[name] = {
             **times,
             "query_points_per_step": points,
             "scenes_per_s": 1e3 / times["main_step_ms"],
             "query_points_per_s": points * 1e3 / times["main_step_ms"],
-            "pretrain_epochs": config.pretrain_epochs,
-            "main_epochs": config.main_epochs,
+            "pretrain_epochs": config.pretrain.epochs,
+            "main_epochs": config.main.epochs,
             "schedule_minutes": (
-                config.pretrain_epochs * len(nominal) * times["pretrain_step_ms"]
-                + config.main_epochs * len(deformed) * times["main_step_ms"]
+                config.pretrain.epochs * len(nominal) * times["pretrain_step_ms"]
+                + config.main.epochs * len(deformed) * times["main_step_ms"]
             ) * 1e-3 / 60,
             "repeats": count,
         }
