@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from skimage import measure
 
-from benchmarks.common import machine_info, markdown_table, time_call, write_json
-from ssd_jax import render
+from benchmarks.common import machine_info, markdown_table, ssd_render_flops, time_call, write_json
+from ssd_jax.ssd.reconstruct import cylinder_template, render_vertices
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.virdo import config as virdo_config
@@ -40,24 +40,6 @@ from ssd_jax.virdo.reconstruct import evaluate_on_grid as virdo_evaluate_on_grid
 
 SSD_VERTEX_COUNTS = (2_500, 10_000, 40_000)
 VIRDO_RESOLUTIONS = (256, 128)
-
-
-def _kernel_macs(layers) -> int:
-    """Multiply-adds per input row of a chain of dense layers (sum of kernel sizes)."""
-    return int(sum(np.prod(layer["kernel"].shape) for layer in layers))
-
-
-def ssd_render_flops(params: dict, num_vertices: int, num_contacts: int) -> int:
-    """Flops (2 per multiply-add) of one SSD reconstruction: F on the contacts, Psi once, OD per vertex."""
-    force = params["force"]
-    per_contact = _kernel_macs(force["stn_points"]) + _kernel_macs(force["pointnet"])
-    once = (
-        _kernel_macs(force["stn_head"]) + 9 * num_contacts  # STN head, then the 3x3 transform
-        + _kernel_macs([force["contact_code"], force["force_code"]])
-        + _kernel_macs(params["hyper"])
-    )
-    per_vertex = _kernel_macs([*params["od"]["hidden"], params["od"]["output"]])
-    return 2 * (per_contact * num_contacts + once + per_vertex * num_vertices)
 
 
 def _ssd_inputs(config, num_shapes: int, num_contacts: int, seed: int = 0):
@@ -76,9 +58,9 @@ def bench_ssd(preset: str, repeats: int, batch: int, vertex_counts, reference_gf
     num_contacts = config.max_contact_points
     rows = []
     for count in vertex_counts:
-        template = jnp.asarray(render.cylinder_template(count).vertices, jnp.float32)
+        template = jnp.asarray(cylinder_template(count).vertices, jnp.float32)
         inputs = _ssd_inputs(config, 1, num_contacts)
-        timing = time_call(lambda: render.render_vertices(params, template, *inputs), repeats)
+        timing = time_call(lambda: render_vertices(params, template, *inputs), repeats)
         flops = ssd_render_flops(params, template.shape[0], num_contacts)
         gflops = flops / (timing["median_ms"] * 1e-3) / 1e9
         rows.append({
@@ -90,11 +72,11 @@ def bench_ssd(preset: str, repeats: int, batch: int, vertex_counts, reference_gf
             "fraction_of_matmul": gflops / reference_gflops,
         })
     default = min(rows, key=lambda r: abs(r["vertices"] - config.template_vertices))
-    template = jnp.asarray(render.cylinder_template(config.template_vertices).vertices, jnp.float32)
+    template = jnp.asarray(cylinder_template(config.template_vertices).vertices, jnp.float32)
     breakdown = render_breakdown(params, template, _ssd_inputs(config, 1, num_contacts), repeats)
     batch_inputs = _ssd_inputs(config, batch, num_contacts)
     batch_timing = time_call(
-        lambda: render.render_vertices(params, template, *batch_inputs), max(3, repeats // 4)
+        lambda: render_vertices(params, template, *batch_inputs), max(3, repeats // 4)
     )
     batch_flops = batch * ssd_render_flops(params, template.shape[0], num_contacts)
     batch_gflops = batch_flops / (batch_timing["median_ms"] * 1e-3) / 1e9
@@ -124,7 +106,7 @@ def render_breakdown(params: dict, template: jax.Array, inputs, repeats: int) ->
         "OD on every vertex (Psi once + OD)": time_call(
             lambda: displace(params, ids[0], z, template), repeats)["median_ms"],
         "whole render": time_call(
-            lambda: render.render_vertices(params, template, *inputs), repeats)["median_ms"],
+            lambda: render_vertices(params, template, *inputs), repeats)["median_ms"],
     }
 
 

@@ -32,17 +32,16 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import machine_info, markdown_table, time_call, write_json
-from benchmarks.render_latency import ssd_render_flops
-from ssd_jax import render, training
+from benchmarks.common import machine_info, markdown_table, ssd_render_flops, time_call, write_json
+from ssd_jax import training
 from ssd_jax.data import Dataset, load
 from ssd_jax.ssd import config as ssd_config
+from ssd_jax.ssd.reconstruct import template_of
 from ssd_jax.ssd import train as ssd_train
 from ssd_jax.virdo import config as virdo_config
 from ssd_jax.virdo import data as virdo_data
@@ -87,9 +86,7 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     config = ssd_config.preset(preset)
     patches = ssd_train.trivial_contacts(dataset, config)
     scenes = ssd_train.scene_arrays(dataset, patches, config)
-    template = render.cylinder_template(
-        config.template_vertices, config.template_radius, config.template_height
-    )
+    template = template_of(config)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
     num_scenes = len(dataset)
 
