@@ -13,7 +13,8 @@ transformed points go through the per-point ``pointnet`` widths (ReLU but
 after the last), a masked mean pool and Linear(-> contact code) + ReLU; then
 Linear([contact code, reaction force] -> force code). Contact sets are padded
 to a common size with a boolean mask; padded points never enter a pool, so
-padding does not change the code.
+padding does not change the code. The encoder takes one contact set or a
+batch of them.
 """
 
 from __future__ import annotations
@@ -65,17 +66,6 @@ def relu_mlp(layers: Sequence[dict], x: jax.Array, final_relu: bool = False) -> 
     return x
 
 
-def masked_max(features: jax.Array, mask: jax.Array) -> jax.Array:
-    """(n, f) features, (n,) bool -> (f,) max over the rows where mask is True."""
-    return jnp.max(jnp.where(mask[:, None], features, -jnp.inf), axis=0)
-
-
-def masked_mean(features: jax.Array, mask: jax.Array) -> jax.Array:
-    """(n, f) features, (n,) bool -> (f,) mean over the rows where mask is True (0 if none)."""
-    weights = mask.astype(features.dtype)
-    return jnp.sum(features * weights[:, None], axis=0) / jnp.maximum(jnp.sum(weights), 1.0)
-
-
 def count(tree) -> int:
     """Number of scalars in a pytree of arrays or ShapeDtypeStructs."""
     return int(sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(tree)))
@@ -109,24 +99,44 @@ def force_encoder_init(keys: Sequence[jax.Array], widths: ForceEncoderWidths) ->
     }
 
 
+def _per_point(layer_fn, x: jax.Array) -> jax.Array:
+    """A row-wise function on (B, C, d) points as one (B * C, d) matrix (one GEMM per layer)."""
+    b, c = x.shape[:2]
+    y = layer_fn(x.reshape(b * c, x.shape[2]))
+    return y.reshape(b, c, y.shape[-1])
+
+
 def force_encoder(
     params: dict, contact: jax.Array, contact_mask: jax.Array, force: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """(force code, contact code) of one contact.
+    """(force code, contact code) of one contact set, or of a batch of them.
+
+    The per-point layers of all contact sets run as one matrix of rows (their
+    weights are shared), which keeps the backward pass's weight gradients plain
+    matrix products; under ``jax.vmap`` they would be batched products that
+    XLA:CPU runs far slower.
 
     Args:
       params: ``force_encoder_init``'s pytree.
-      contact: (C, 3) float32 contact points, padded.
-      contact_mask: (C,) bool, True for real contact points (at least one).
-      force: (3,) reaction force.
+      contact: (C, 3) or (B, C, 3) float32 contact points, padded.
+      contact_mask: (C,) or (B, C) bool, True for real contact points (at least one per set).
+      force: (3,) or (B, 3) reaction force.
 
     Returns:
-      ((force_code,), (contact_code,)) float32.
+      ((force_code,), (contact_code,)) float32, with the leading B when batched.
     """
-    h = relu_mlp(params["stn_points"], contact, final_relu=True)
-    h = masked_max(h, contact_mask)
-    transform = relu_mlp(params["stn_head"], h).reshape(3, 3) + jnp.eye(3, dtype=h.dtype)
-    h = relu_mlp(params["pointnet"], contact @ transform)
-    contact_code = jax.nn.relu(dense(params["contact_code"], masked_mean(h, contact_mask)))
-    joined = jnp.concatenate([contact_code, force.astype(contact_code.dtype)])
+    if contact.ndim == 2:
+        code, contact_code = force_encoder(params, contact[None], contact_mask[None], force[None])
+        return code[0], contact_code[0]
+    mask = contact_mask[:, :, None]
+    h = _per_point(lambda x: relu_mlp(params["stn_points"], x, final_relu=True), contact)
+    h = jnp.max(jnp.where(mask, h, -jnp.inf), axis=1)
+    transform = relu_mlp(params["stn_head"], h).reshape(-1, 3, 3) + jnp.eye(3, dtype=h.dtype)
+    # (B, C, 3) x (B, 3, 3) as three-term sums: a tiny batched matmul costs more than it computes.
+    moved = jnp.sum(contact[:, :, :, None] * transform[:, None, :, :], axis=2)
+    h = _per_point(lambda x: relu_mlp(params["pointnet"], x), moved)
+    weights = mask.astype(h.dtype)
+    pooled = jnp.sum(h * weights, axis=1) / jnp.maximum(jnp.sum(weights, axis=1), 1.0)
+    contact_code = jax.nn.relu(dense(params["contact_code"], pooled))
+    joined = jnp.concatenate([contact_code, force.astype(contact_code.dtype)], axis=1)
     return dense(params["force_code"], joined), contact_code

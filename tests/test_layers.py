@@ -1,22 +1,10 @@
 """Tests of the shared layers (``ssd_jax.layers``) against numpy written out by hand."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from ssd_jax import layers
-
-
-def test_masked_pools_equal_pools_over_the_real_rows_only():
-    rng = np.random.default_rng(0)
-    features = rng.normal(size=(7, 5)).astype(np.float32)
-    mask = np.array([True, False, True, True, False, False, True])
-    features[~mask] = 1e6  # padded rows hold garbage that must not count
-    np.testing.assert_allclose(layers.masked_max(jnp.asarray(features), jnp.asarray(mask)),
-                               features[mask].max(axis=0))
-    np.testing.assert_allclose(layers.masked_mean(jnp.asarray(features), jnp.asarray(mask)),
-                               features[mask].mean(axis=0), rtol=1e-6)
 
 
 def test_initialisers_draw_pytorch_and_kaiming_distributions():
@@ -55,3 +43,12 @@ def test_force_encoder_matches_a_numpy_forward_pass():
     expected = dense(params["force_code"], np.concatenate([expected_contact, force]))
     np.testing.assert_allclose(contact_code, expected_contact, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(code, expected, rtol=1e-5, atol=1e-6)
+    # A batch: each set's code as alone, whatever its padding (garbage in the padded rows).
+    other = rng.normal(size=(6, 3)).astype(np.float32)
+    other_mask = np.array([True, True] + [False] * 4)
+    other[~other_mask] = 50.0
+    batch_codes, _ = layers.force_encoder(params, np.stack([contact, other]), np.stack([mask, other_mask]),
+                                          np.stack([force, -force]))
+    alone, _ = layers.force_encoder(params, other[:2], other_mask[:2], -force)
+    np.testing.assert_allclose(batch_codes[0], code, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(batch_codes[1], alone, rtol=1e-5, atol=1e-6)

@@ -12,7 +12,9 @@
 
 Scene terms are averaged over the batch. Each step draws a fixed number of
 query points, template vertices and surface points per scene (uniformly, with
-replacement, from the scene's real points), so shapes never change.
+replacement, from the scene's real points), so shapes never change. The
+networks run on the whole batch at once (``model``'s batched forms: every
+per-point layer one matrix product over all scenes' points).
 """
 
 from __future__ import annotations
@@ -26,34 +28,27 @@ from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig
 
 
-def scene_terms(params, config: SSDConfig, scene: dict, template: jax.Array, key: jax.Array) -> dict:
-    """L_vec, L_CD and sum(theta^2) of one scene.
+def draws(config: SSDConfig, num_points: jax.Array, num_surface: jax.Array, num_template: int,
+          key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(B, query_points), (B, template_points), (B, surface_points) int32 indices of one step.
 
-    Args:
-      params: SSD parameters.
-      config: the SSD config (point counts).
-      scene: one scene's padded arrays: ``object_id`` (), ``points``/``closest``
-        (M, 3), ``num_points`` (), ``surface`` (S, 3), ``num_surface`` (),
-        ``contact`` (C, 3), ``contact_mask`` (C,), ``force`` (3,).
-      template: (V, 3) template vertices.
-      key: PRNG key for the point draws.
+    Scene b draws with the b-th of ``split(key, B)``, split again in three (query,
+    template, surface); uniformly with replacement among its real points.
     """
-    query_key, template_key, surface_key = jax.random.split(key, 3)
-    index = draw_with_replacement(query_key, scene["num_points"], config.query_points)
-    query, target = scene["points"][index], scene["closest"][index]
-    vertices = template[draw_with_replacement(template_key, template.shape[0], config.template_points)]
-    surface = scene["surface"][draw_with_replacement(surface_key, scene["num_surface"], config.surface_points)]
-    z = model.force_code(params, scene["contact"], scene["contact_mask"], scene["force"])
-    theta = model.modulation(params, scene["object_id"], z)
-    displacement = model.apply_od(params, theta, jnp.concatenate([query, vertices]))
-    moved_query = query + displacement[: config.query_points]
-    moved_vertices = vertices + displacement[config.query_points :]
-    return {
-        "vec": jnp.mean(jnp.sum((moved_query - target) ** 2, axis=-1)),
-        "cd": chamfer_distance(moved_vertices, surface),
-        "theta_sq": jnp.sum(theta**2),
-        "theta_count": jnp.asarray(theta.size, jnp.float32),
-    }
+    keys = jax.random.split(key, num_points.shape[0])
+
+    def one(scene_key, points_count, surface_count):
+        query_key, template_key, surface_key = jax.random.split(scene_key, 3)
+        return (draw_with_replacement(query_key, points_count, config.query_points),
+                draw_with_replacement(template_key, num_template, config.template_points),
+                draw_with_replacement(surface_key, surface_count, config.surface_points))
+
+    return jax.vmap(one)(keys, num_points, num_surface)
+
+
+def _rows(array: jax.Array, index: jax.Array) -> jax.Array:
+    """array[b, index[b]] for (B, M, 3) arrays and (B, n) indices."""
+    return jnp.take_along_axis(array, index[:, :, None], axis=1)
 
 
 def loss(params, config: SSDConfig, scenes: dict, template: jax.Array, key: jax.Array):
@@ -62,26 +57,35 @@ def loss(params, config: SSDConfig, scenes: dict, template: jax.Array, key: jax.
     Args:
       params: SSD parameters.
       config: the SSD config (loss weights, point counts).
-      scenes: the arrays of ``scene_terms`` with a leading batch axis (B, ...).
+      scenes: B scenes' padded arrays: ``object_id`` (B,), ``points``/``closest``
+        (B, M, 3), ``num_points`` (B,), ``surface`` (B, S, 3), ``num_surface`` (B,),
+        ``contact`` (B, C, 3), ``contact_mask`` (B, C), ``force`` (B, 3).
       template: (V, 3) template vertices.
-      key: PRNG key.
+      key: PRNG key of the step's point draws.
 
     Returns:
       (loss scalar, stats) with stats ``loss/vec``, ``loss/cd``, ``loss/alpha``,
       ``loss/w``, ``loss/shape``, ``loss/reg`` (unweighted terms).
     """
-    batch = scenes["object_id"].shape[0]
     template = jnp.asarray(template)
-    terms = jax.vmap(scene_terms, in_axes=(None, None, 0, None, 0))(
-        params, config, scenes, template, jax.random.split(key, batch)
-    )
-    l_vec = jnp.mean(terms["vec"])
-    l_cd = jnp.mean(terms["cd"])
+    query_index, vertex_index, surface_index = draws(
+        config, scenes["num_points"], scenes["num_surface"], template.shape[0], key)
+    query, target = _rows(scenes["points"], query_index), _rows(scenes["closest"], query_index)
+    vertices = template[vertex_index]
+    surface = _rows(scenes["surface"], surface_index)
+    z = model.force_code(params, scenes["contact"], scenes["contact_mask"], scenes["force"])
+    theta = model.modulation(params, scenes["object_id"], z)  # (B, 2 * depth, width)
+    displacement = model.apply_od(params, theta, jnp.concatenate([query, vertices], axis=1))
+    moved_query = query + displacement[:, : config.query_points]
+    moved_vertices = vertices + displacement[:, config.query_points :]
+    l_vec = jnp.mean(jnp.sum((moved_query - target) ** 2, axis=-1))
+    l_cd = jnp.mean(jax.vmap(chamfer_distance)(moved_vertices, surface))
     l_alpha = jnp.mean(params["alpha"] ** 2)
     od_layers = [*params["od"]["hidden"], params["od"]["output"]]
     kernel_sq = sum(jnp.sum(layer["kernel"] ** 2) for layer in od_layers)
     kernel_count = sum(layer["kernel"].size for layer in od_layers)
-    l_w = (kernel_sq + jnp.mean(terms["theta_sq"])) / (kernel_count + terms["theta_count"][0])
+    theta_count = theta.shape[1] * theta.shape[2]
+    l_w = (kernel_sq + jnp.sum(theta**2) / theta.shape[0]) / (kernel_count + theta_count)
     shape_term = l_vec + l_cd
     reg_term = l_alpha + l_w
     total = config.lambda_shape * shape_term + config.lambda_reg * reg_term

@@ -69,35 +69,46 @@ def count_params(params: Params) -> dict[str, int]:
 
 
 def force_code(params: Params, contact: jax.Array, contact_mask: jax.Array, force: jax.Array) -> jax.Array:
-    """Force code z of one contact.
+    """Force code z of one contact set, or of a batch of them.
 
     Args:
       params: the SSD parameters.
-      contact: (C, 3) float32 contact points, padded.
-      contact_mask: (C,) bool, True for real contact points (at least one).
-      force: (3,) float32 reaction force.
+      contact: (C, 3) or (B, C, 3) float32 contact points, padded.
+      contact_mask: (C,) or (B, C) bool, True for real contact points (at least one per set).
+      force: (3,) or (B, 3) float32 reaction force.
 
     Returns:
-      (force_code_size,) float32.
+      (force_code_size,) or (B, force_code_size) float32.
     """
     return layers.force_encoder(params["force"], contact, contact_mask, force)[0]
 
 
 def modulation(params: Params, object_id: jax.Array, z: jax.Array) -> jax.Array:
-    """theta = Psi(alpha[object_id], z): (2 * od_depth, od_width) FiLM (gamma, beta) rows."""
-    h = jnp.concatenate([params["alpha"][object_id], z])
+    """theta = Psi(alpha[object_id], z): (2 * od_depth, od_width) FiLM (gamma, beta) rows of one
+    shape, or (B, 2 * od_depth, od_width) of B shapes for (B,) ids and (B, d) codes."""
+    h = jnp.concatenate([params["alpha"][object_id], z], axis=-1)
     theta = layers.relu_mlp(params["hyper"], h)
     width = params["od"]["output"]["kernel"].shape[0]
-    return theta.reshape(-1, width)
+    return theta.reshape(*theta.shape[:-1], -1, width)
 
 
 def apply_od(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
-    """OD(points; theta): (N, 3) displacements of (N, 3) points under one shape's modulation."""
-    h = points
+    """OD(points; theta): (N, 3) displacements of (N, 3) points under one shape's theta, or
+    (B, N, 3) of (B, N, 3) points, scene b under theta[b] (B, 2 * od_depth, od_width).
+
+    The batched form runs every layer as one (B * N, width) matrix product (OD's
+    weights are shared; only gamma and beta differ per shape), so its weight
+    gradients stay plain matrix products.
+    """
+    if points.ndim == 2:
+        return apply_od(params, theta[None], points[None])[0]
+    b, n, _ = points.shape
+    h = points.reshape(b * n, 3)
     for depth, layer in enumerate(params["od"]["hidden"]):
-        gamma, beta = theta[2 * depth], theta[2 * depth + 1]
-        h = jax.nn.relu(layers.dense(layer, h) * (1.0 + gamma) + beta)
-    return layers.dense(params["od"]["output"], h)
+        gamma, beta = theta[:, 2 * depth, None, :], theta[:, 2 * depth + 1, None, :]  # (B, 1, w)
+        pre = layers.dense(layer, h).reshape(b, n, -1)
+        h = jax.nn.relu(pre * (1.0 + gamma) + beta).reshape(b * n, -1)
+    return layers.dense(params["od"]["output"], h).reshape(b, n, 3)
 
 
 def displace(params: Params, object_id: jax.Array, z: jax.Array, points: jax.Array) -> jax.Array:
@@ -105,11 +116,11 @@ def displace(params: Params, object_id: jax.Array, z: jax.Array, points: jax.Arr
 
     Args:
       params: the SSD parameters.
-      object_id: int scalar, row of ``params['alpha']``.
-      z: (force_code_size,) force code from ``force_code``.
-      points: (N, 3) float32.
+      object_id: int scalar, row of ``params['alpha']`` (or (B,) ids).
+      z: (force_code_size,) force code from ``force_code`` (or (B, force_code_size)).
+      points: (N, 3) float32 (or (B, N, 3)).
 
     Returns:
-      (N, 3) float32 displacements d; points + d lie on the surface.
+      (N, 3) (or (B, N, 3)) float32 displacements d; points + d lie on the surface.
     """
     return apply_od(params, modulation(params, object_id, z), points)

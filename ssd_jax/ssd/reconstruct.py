@@ -115,11 +115,9 @@ def render_vertices(
       (K, V, 3) float32 vertices x + OD(x) of each shape.
     """
 
-    def one(object_id, contact, mask, force):
-        z = model.force_code(params, contact, mask, force)
-        return template_vertices + model.displace(params, object_id, z, template_vertices)
-
-    return jax.vmap(one)(object_ids, contacts, contact_masks, forces)
+    z = model.force_code(params, contacts, contact_masks, forces)
+    points = jnp.broadcast_to(template_vertices, (object_ids.shape[0], *template_vertices.shape))
+    return points + model.displace(params, object_ids, z, points)
 
 
 def to_mesh(vertices: np.ndarray, template: trimesh.Trimesh) -> trimesh.Trimesh:
