@@ -8,16 +8,16 @@ Each step is the jitted, state-donating step the trainers run
 (cached; generated on first use), or ``--data``. The median of ``--repeats``
 steps after warm-up, each waited on with ``block_until_ready``.
 
-SSD, at the default (``cpu``) preset, whose step is the ``paper`` preset's
-step (the presets differ only in epochs): scenes and query points per second;
+SSD, at the default (``cpu``) preset: scenes and query points per second;
 achieved GFLOP/s, counting 3x the forward multiply-adds (forward + the
 backward's two products per layer) of the force encoder on the contact set,
 the hyper-network once, OD on the query and template points, and the
 Chamfer term's distance matrix; the same step split into forward only,
 forward + backward (also for the force encoder's and OD's weights alone), and
 the whole step with Adam, to show where the time goes;
-and the wall time of a full ``paper``-preset run on the ``known`` split
-(500 epochs over every scene).
+and, from this step time, the wall time of the preset's own schedule on the
+benchmark's data (``preset_minutes``) and of 500 epochs (``paper_preset_*``,
+the published epoch count) over it.
 
 VIRDO, one scene per step as its public code: stage 1 (object SDF
 hyper-network) and stage 2 (force encoder and deformation hyper-network) at
@@ -88,13 +88,14 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     scenes = ssd_train.scene_arrays(dataset, patches, config)
     template = template_of(config)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
-    num_scenes = len(dataset)
+    pool = ssd_train.epoch_pool(dataset, config)
+    steps_per_epoch, num_steps = ssd_train.schedule(len(pool), config)
 
     def batch_of_step(step: int) -> dict:
-        index = ssd_train.batch_indices(step, num_scenes, config)
+        index = ssd_train.batch_indices(step, pool, config)
         return {"scenes": scenes, "template": template_vertices, "index": index}
 
-    state = ssd_train.fresh_state(config, dataset.num_objects)
+    state = ssd_train.fresh_state(config, dataset.num_objects, num_steps)
     params = state.params
     batch = batch_of_step(0)
     key = jax.random.PRNGKey(0)
@@ -107,13 +108,12 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
         part_grad = jax.jit(jax.grad(
             lambda q, p, b, part=part: ssd_train.batch_loss(config, {**p, part: q}, b, key)[0]))
         part_ms[part] = time_call(lambda: part_grad(params[part], params, batch), repeats)["median_ms"]
-    step = time_steps(ssd_train.train_step(config), ssd_train.fresh_state(config, dataset.num_objects),
-                      batch_of_step, repeats)
+    step = time_steps(ssd_train.train_step(config, num_steps),
+                      ssd_train.fresh_state(config, dataset.num_objects, num_steps), batch_of_step, repeats)
     num_contacts = int(scenes["contact"].shape[1])
     flops = ssd_step_flops(params, config, num_contacts)
     step_ms = step["median_ms"]
     gflops = flops / (step_ms * 1e-3) / 1e9
-    steps_per_epoch, _ = ssd_train.schedule(num_scenes, config)
     paper_steps = paper_epochs * steps_per_epoch
     return {
         "preset": preset,
@@ -136,7 +136,10 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
         },
         "paper_preset_steps": paper_steps,
         "paper_preset_minutes": paper_steps * step_ms * 1e-3 / 60,
-        "paper_preset_scenes": num_scenes,
+        "paper_preset_scenes": len(dataset),
+        "preset_epochs": config.epochs,
+        "preset_steps": num_steps,
+        "preset_minutes": num_steps * step_ms * 1e-3 / 60,
         "repeats": step["repeats"],
     }
 

@@ -43,8 +43,12 @@ class SSDConfig:
     # --- training (the paper, Sec. IV-B) ---
     epochs: int = 500  # passes over the training scenes
     batch_size: int = 16  # scenes per optimiser step (vmapped)
-    lr_object_codes: float = 1e-4  # Adam learning rate of alpha
-    lr_networks: float = 5e-5  # Adam learning rate of F, Psi and OD
+    lr_object_codes: float = 1e-4  # Adam (peak) learning rate of alpha
+    lr_networks: float = 5e-5  # Adam (peak) learning rate of F, Psi and OD
+    lr_schedule: str = "constant"  # "constant" (the paper) or "cosine": linear warm-up, half-cosine decay
+    warmup_fraction: float = 0.0  # cosine: share of the steps warming up linearly from 0
+    final_lr_fraction: float = 0.0  # cosine: the last step's rate as a share of the peak
+    nominal_repeats: int = 1  # visits of each nominal scene per epoch (deformed scenes: 1)
     query_points: int = 512  # query points (on- and off-surface) drawn per scene per step
     template_points: int = 256  # template vertices drawn per scene per step for L_CD
     surface_points: int = 256  # GT surface points drawn per scene per step for L_CD
@@ -77,6 +81,12 @@ class SSDConfig:
         for name, value in positive.items():
             if not value > 0:
                 raise ValueError(f"SSDConfig.{name} must be > 0, got {value!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"SSDConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if not (0 <= self.warmup_fraction < 1 and 0 <= self.final_lr_fraction <= 1):
+            raise ValueError("SSDConfig: warmup_fraction must be in [0, 1) and final_lr_fraction in [0, 1]")
+        if not isinstance(self.nominal_repeats, int) or self.nominal_repeats < 1:
+            raise ValueError(f"SSDConfig.nominal_repeats must be a positive integer, got {self.nominal_repeats!r}")
         if self.epochs < 0 or self.trivial_contact_points < 0:
             raise ValueError("SSDConfig: epochs and trivial_contact_points must be >= 0")
         if not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:

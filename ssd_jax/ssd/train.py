@@ -120,14 +120,37 @@ def dataset_fingerprint(dataset: Dataset) -> str:
     return digest.hexdigest()[:16]
 
 
-def make_optimizer(config: SSDConfig) -> optax.GradientTransformation:
-    """Adam with the paper's two learning rates: object codes vs. F, Psi and OD."""
+def learning_rate(peak: float, config: SSDConfig, num_steps: int):
+    """The learning rate at each optimiser step (an optax schedule) for a peak rate.
+
+    ``constant``: the peak throughout (the paper). ``cosine``: a linear warm-up
+    from 0 over the first ``warmup_fraction`` of the steps, then a half cosine
+    from the peak down to ``final_lr_fraction`` of it at the last step.
+    """
+    if config.lr_schedule == "constant":
+        return lambda count: jnp.asarray(peak, jnp.float32)
+    warmup = max(1, round(config.warmup_fraction * num_steps)) if config.warmup_fraction > 0 else 0
+    decay = max(1, num_steps - warmup)
+    end = peak * config.final_lr_fraction
+
+    def rate(count):
+        count = jnp.asarray(count, jnp.float32)
+        rising = peak * (count + 1) / max(warmup, 1)
+        falling = end + (peak - end) * 0.5 * (1 + jnp.cos(jnp.pi * jnp.clip((count - warmup) / decay, 0, 1)))
+        return jnp.where(count < warmup, rising, falling)
+
+    return rate
+
+
+def make_optimizer(config: SSDConfig, num_steps: int) -> optax.GradientTransformation:
+    """Adam with two learning rates, object codes vs. F, Psi and OD, on the config's schedule."""
     labels = lambda params: {  # noqa: E731
         part: jax.tree_util.tree_map(lambda _: "codes" if part == "alpha" else "networks", value)
         for part, value in params.items()
     }
     return optax.multi_transform(
-        {"codes": optax.adam(config.lr_object_codes), "networks": optax.adam(config.lr_networks)},
+        {"codes": optax.adam(learning_rate(config.lr_object_codes, config, num_steps)),
+         "networks": optax.adam(learning_rate(config.lr_networks, config, num_steps))},
         labels,
     )
 
@@ -140,22 +163,31 @@ def batch_loss(config: SSDConfig, params, batch: dict, key: jax.Array):
 
 
 @functools.lru_cache(maxsize=4)
-def train_step(config: SSDConfig):
-    """The jitted train step of a config, built once per process so repeated runs reuse its compilation."""
-    return training.make_train_step(functools.partial(batch_loss, config), make_optimizer(config))
+def train_step(config: SSDConfig, num_steps: int):
+    """The jitted train step of a config and run length, built once per process so repeated runs
+    reuse its compilation."""
+    return training.make_train_step(functools.partial(batch_loss, config), make_optimizer(config, num_steps))
 
 
-def schedule(num_scenes: int, config: SSDConfig) -> tuple[int, int]:
-    """(steps per epoch, total steps): every epoch visits every scene at least once."""
-    steps_per_epoch = max(1, math.ceil(num_scenes / config.batch_size))
+def epoch_pool(dataset: Dataset, config: SSDConfig) -> np.ndarray:
+    """The scene indices one epoch visits: every deformed scene once, every nominal scene
+    ``nominal_repeats`` times (6 nominal shapes among 150 scenes are otherwise rarely seen)."""
+    return np.concatenate([[k] * (config.nominal_repeats if s.is_nominal else 1)
+                           for k, s in enumerate(dataset)]).astype(np.int32)
+
+
+def schedule(pool_size: int, config: SSDConfig) -> tuple[int, int]:
+    """(steps per epoch, total steps): every epoch visits every entry of the pool at least once."""
+    steps_per_epoch = max(1, math.ceil(pool_size / config.batch_size))
     return steps_per_epoch, config.epochs * steps_per_epoch
 
 
-def batch_indices(step: int, num_scenes: int, config: SSDConfig) -> np.ndarray:
-    """(batch_size,) int32 scene indices of a step: a fresh permutation per epoch, a pure function of step."""
-    steps_per_epoch, _ = schedule(num_scenes, config)
+def batch_indices(step: int, pool: np.ndarray, config: SSDConfig) -> np.ndarray:
+    """(batch_size,) int32 scene indices of a step: a fresh permutation of the epoch's pool per
+    epoch, a pure function of the step."""
+    steps_per_epoch, _ = schedule(len(pool), config)
     epoch, position = divmod(step, steps_per_epoch)
-    order = np.random.default_rng([config.seed, epoch]).permutation(num_scenes)
+    order = pool[np.random.default_rng([config.seed, epoch]).permutation(len(pool))]
     order = np.resize(order, steps_per_epoch * config.batch_size)
     return order[position * config.batch_size : (position + 1) * config.batch_size].astype(np.int32)
 
@@ -167,14 +199,15 @@ def _run_record(config: SSDConfig, dataset: Dataset) -> dict:
         "num_objects": dataset.num_objects,
         "object_ids": list(dataset.object_ids),
         "num_scenes": len(dataset),
+        "epoch_scenes": int(len(epoch_pool(dataset, config))),
         "data": dataset_fingerprint(dataset),
     }
 
 
-def fresh_state(config: SSDConfig, num_objects: int) -> training.TrainState:
+def fresh_state(config: SSDConfig, num_objects: int, num_steps: int) -> training.TrainState:
     """The train state at step 0: parameters from ``config.seed``, Adam initialised."""
     params = model.init(jax.random.PRNGKey(config.seed), config, num_objects)
-    return training.create_state(params, make_optimizer(config), config.seed + 1)
+    return training.create_state(params, make_optimizer(config, num_steps), config.seed + 1)
 
 
 def train_ssd(
@@ -189,18 +222,19 @@ def train_ssd(
     run_dir = Path(run_dir)
     num_objects = dataset.num_objects
     patches = trivial_contacts(dataset, config)
-    state = fresh_state(config, num_objects)
+    pool = epoch_pool(dataset, config)
+    steps_per_epoch, num_steps = schedule(len(pool), config)
+    state = fresh_state(config, num_objects, num_steps)
     counts = model.count_params(state.params)
     if progress:
         print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
     template = template_of(config)
     data = scene_arrays(dataset, patches, config)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
-    steps_per_epoch, num_steps = schedule(len(dataset), config)
-    step_fn = train_step(config)
+    step_fn = train_step(config, num_steps)
 
     def batches(step: int) -> dict:
-        index = batch_indices(step, len(dataset), config)
+        index = batch_indices(step, pool, config)
         return {"scenes": data, "template": template_vertices, "index": index}
 
     record = _run_record(config, dataset)
@@ -235,12 +269,12 @@ def load_run(run_dir: str | Path) -> Run:
         raise ValueError(f"{run_dir}: not an SSD run (its config.json has no 'ssd' section)")
     config = from_dict(record["ssd"])
     num_objects = int(record["num_objects"])
-    restored = training.restore_latest(run_dir, fresh_state(config, num_objects))
+    steps_per_epoch, num_steps = schedule(int(record.get("epoch_scenes", record["num_scenes"])), config)
+    restored = training.restore_latest(run_dir, fresh_state(config, num_objects, num_steps))
     if restored is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint yet")
     state, train_seconds = restored
     patches = load_trivial_contacts(run_dir)
-    steps_per_epoch, _ = schedule(int(record["num_scenes"]), config)
     epochs = int(state.step) / steps_per_epoch
     return Run(
         params=state.params, config=config, num_objects=num_objects,

@@ -25,10 +25,10 @@ def test_one_training_step_lowers_the_loss(small_dataset):
     template = cylinder_template(config.template_vertices).vertices
     batch = {"scenes": data, "template": template, "index": np.arange(config.batch_size, dtype=np.int32)}
     loss_fn = functools.partial(ssd_train.batch_loss, config)
-    state = ssd_train.fresh_state(config, small_dataset.num_objects)
+    state = ssd_train.fresh_state(config, small_dataset.num_objects, num_steps=10)
     key = jax.random.fold_in(state.rng, 0)
     before, _ = loss_fn(state.params, batch, key)
-    optimizer = ssd_train.make_optimizer(config)
+    optimizer = ssd_train.make_optimizer(config, num_steps=10)
     grads = jax.grad(lambda p: loss_fn(p, batch, key)[0])(state.params)
     updates, _ = optimizer.update(grads, state.opt_state, state.params)
     after, stats = loss_fn(jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates), batch, key)
@@ -104,3 +104,26 @@ def test_trivial_contact_is_an_on_surface_patch_fixed_by_the_seed(small_dataset)
         assert np.isin(patch, nominal.points).all()
         np.testing.assert_array_equal(patch, again[object_id])
     assert any(not np.array_equal(patches[k], other[k]) for k in patches)
+
+
+def test_cosine_schedule_warms_up_linearly_then_decays_to_its_floor():
+    config = dataclasses.replace(SMOKE, lr_schedule="cosine", warmup_fraction=0.1, final_lr_fraction=0.05)
+    rate = ssd_train.learning_rate(2e-3, config, num_steps=100)
+    values = np.array([float(rate(step)) for step in range(100)])
+    np.testing.assert_allclose(values[:10], 2e-3 * np.arange(1, 11) / 10, rtol=1e-6)  # warm-up
+    assert values[10] == pytest.approx(2e-3)
+    # Half a cosine from the peak to 5 % of it over the remaining 90 steps.
+    expected = 1e-4 + (2e-3 - 1e-4) * 0.5 * (1 + np.cos(np.pi * (np.arange(10, 100) - 10) / 90))
+    np.testing.assert_allclose(values[10:], expected, rtol=1e-5)
+    constant = ssd_train.learning_rate(2e-3, SMOKE, num_steps=100)
+    assert float(constant(0)) == float(constant(99)) == pytest.approx(2e-3)
+
+
+def test_each_epoch_visits_every_deformed_scene_once_and_each_nominal_scene_repeatedly(small_dataset):
+    config = dataclasses.replace(SMOKE, nominal_repeats=3, batch_size=4)
+    pool = ssd_train.epoch_pool(small_dataset, config)
+    steps_per_epoch, _ = ssd_train.schedule(len(pool), config)
+    visited = np.concatenate([ssd_train.batch_indices(step, pool, config) for step in range(steps_per_epoch)])
+    counts = np.bincount(visited[: len(pool)], minlength=len(small_dataset))
+    for index, scene in enumerate(small_dataset):
+        assert counts[index] == (3 if scene.is_nominal else 1)
