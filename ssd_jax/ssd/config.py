@@ -1,10 +1,15 @@
 """SSD configuration: one flat dataclass with the paper's values as defaults, and presets.
 
 Presets (``preset(name, **overrides)``):
-  paper  the published schedule: 500 epochs, the paper's loss weights and
-         learning rates; each step draws a fixed number of query, template and
-         surface points per scene (the paper does not say how many it uses)
-  cpu    the default: the same model and loss, 150 epochs
+  paper  the published recipe: 500 epochs, the paper's loss weights and constant
+         learning rates (1e-4 codes, 5e-5 networks); each step draws a fixed
+         number of query, template and surface points per scene (the paper does
+         not say how many it uses)
+  cpu    the default: the same model, loss and 500 epochs, with the training
+         settings chosen on validation scenes (docs/results/ablation.md): peak
+         learning rates 3e-3 (codes) and 1e-3 (networks) with a 5 % linear
+         warm-up and a cosine decay to 0, each nominal scene visited 4 times an
+         epoch, 512 template and 512 surface points in L_CD
   smoke  a tiny model for tests: seconds on tiny data
 """
 
@@ -101,7 +106,15 @@ class SSDConfig:
 
 PRESETS = {
     "paper": {},
-    "cpu": {"epochs": 150},
+    "cpu": {
+        "lr_object_codes": 3e-3,
+        "lr_networks": 1e-3,
+        "lr_schedule": "cosine",
+        "warmup_fraction": 0.05,
+        "nominal_repeats": 4,
+        "template_points": 512,
+        "surface_points": 512,
+    },
     "smoke": {
         "stn_point_widths": (8, 16, 32),
         "stn_head_widths": (16, 8),
