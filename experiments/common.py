@@ -132,6 +132,31 @@ def default_data_path(preset: ExperimentPreset) -> Path:
     return Path(sim.default_dataset_path(preset.data_preset))
 
 
+CACHE_PREFIX = "$SSD_JAX_CACHE/"  # how a dataset of the simulator's cache is named in results
+
+
+def portable_data_path(path: Path) -> str:
+    """How results name a dataset, without this machine's paths: ``$SSD_JAX_CACHE/<file>`` for
+    the simulator's cache, a path relative to the working directory for a file below it, else
+    the absolute path."""
+    from ssd_jax import sim
+
+    path = Path(path).resolve()
+    for root, prefix in ((Path(sim.cache_directory()).resolve(), CACHE_PREFIX), (Path.cwd().resolve(), "")):
+        if path.is_relative_to(root):
+            return prefix + path.relative_to(root).as_posix()
+    return str(path)
+
+
+def resolve_data_path(name: str) -> Path:
+    """The file a ``portable_data_path`` name (or any path) stands for on this machine."""
+    from ssd_jax import sim
+
+    if name.startswith(CACHE_PREFIX):
+        return Path(sim.cache_directory()) / name[len(CACHE_PREFIX):]
+    return Path(name).resolve()
+
+
 def load_dataset(path: Path) -> Dataset:
     """Reads the dataset at ``path``, with an error naming the path if it is missing."""
     if not Path(path).exists():
@@ -280,7 +305,8 @@ def kept_methods(out_dir: Path, identity: dict, rerun: Sequence[str]) -> dict:
     if not path.is_file():
         return {}
     previous = json.loads(path.read_text())
-    if any(previous.get(key) != value for key, value in identity.items()):
+    same_data = resolve_data_path(previous.get("data", "")) == resolve_data_path(identity["data"])
+    if not same_data or any(previous.get(key) != value for key, value in identity.items() if key != "data"):
         return {}
     return {name: entry for name, entry in previous["methods"].items() if name not in rerun}
 
@@ -317,7 +343,7 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
     started_at, started = now_iso(), time.perf_counter()
     identity = {"experiment": experiment, "split": split_name, "options": options,
                 "preset": settings.preset.name, "seed": settings.seed,
-                "data": str(Path(settings.data_path).resolve())}
+                "data": portable_data_path(settings.data_path)}
     kept = kept_methods(out_dir, identity, settings.methods)
     runs = {name: run_method(name, split, settings, out_dir, groups) for name in settings.methods}
     metrics = {name: kept[name] if name in kept else runs[name].metrics

@@ -98,7 +98,7 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
         split_name, options, seed = "known", {}, settings.seed
         run_dir, preset, source = out_dir / "runs" / method, settings.preset.name, None
     else:
-        data_path, split_name, options = Path(run["data"]), run["split"], run["options"]
+        data_path, split_name, options = common.resolve_data_path(run["data"]), run["split"], run["options"]
         seed, run_dir, preset, source = run["seed"], Path(run["run_dir"]), run["preset"], run
     split = common.make_split(split_name, common.load_dataset(data_path), **options)
     model = module.fit(split.train, run_dir, preset=preset, seed=seed,
@@ -123,7 +123,7 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
         "run_dir": str(run_dir),
         "source_metrics": None if source is None else source["metrics"],
         "source_split": split_name,
-        "data": str(data_path),
+        "data": common.portable_data_path(data_path),
         "num_train_scenes": len(split.train.scenes),
     }
 

@@ -79,3 +79,20 @@ def test_render_refuses_a_malformed_contact_file(trained_run):
     with pytest.raises(SystemExit, match="contact points must be a non-empty"):
         cli.main(["render", "--run", str(run), "--object", "0", "--force", "0,1,0",
                   "--contact", str(contact), "--out", str(folder / "bad.ply")])
+
+
+@pytest.mark.parametrize("method", ["nearest", "virdo"])
+def test_every_registered_method_trains_renders_and_evaluates(tmp_path, method):
+    data = tmp_path / "spheres.npz"
+    save(make_dataset(num_objects=2, num_deformations=3), data)
+    run = tmp_path / "run"
+    cli.main(["train", "--method", method, "--data", str(data), "--split", "known", "--out", str(run),
+              "--preset", "smoke"])
+    assert json.loads((run / cli.CLI_FILE).read_text())["method"] == method
+    out = tmp_path / "shape.ply"
+    cli.main(["render", "--run", str(run), "--object", "1", "--force", "0,0,0", "--out", str(out)])
+    assert out.is_file()
+    cli.main(["evaluate", "--run", str(run), "--points", "300"])
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["method"] == method
+    assert metrics["num_scenes"] == 8 and len(metrics["per_scene"]) + len(metrics["failures"]) == 8

@@ -373,7 +373,9 @@ def test_smoke_force_gen(smoke_results):
     dataset = smoke_dataset(root)
     check_schema(document, out, len(dataset.object_ids), ("ssd",))
     assert TOP_KEYS <= set(documents["force_gen"])
-    assert document["data"] == str(next((root / "cache").glob("*.npz")).resolve())
+    assert document["data"] == "$SSD_JAX_CACHE/" + next((root / "cache").glob("*.npz")).name
+    for written in (out / "metrics.json", out / "table.md"):  # no path of this machine in results
+        assert str(root) not in written.read_text() and str(root.resolve()) not in written.read_text()
     entry = document["methods"]["ssd"]
     assert entry["epochs"] > 0 and entry["params"] > 0 and entry["train_seconds"] > 0
     assert all(scene["watertight"] for scene in entry["per_scene"])
