@@ -90,8 +90,11 @@ def test_every_registered_method_trains_renders_and_evaluates(tmp_path, method):
               "--preset", "smoke"])
     assert json.loads((run / cli.CLI_FILE).read_text())["method"] == method
     out = tmp_path / "shape.ply"
-    cli.main(["render", "--run", str(run), "--object", "1", "--force", "0,0,0", "--out", str(out)])
-    assert out.is_file()
+    try:
+        cli.main(["render", "--run", str(run), "--object", "1", "--force", "0,0,0", "--out", str(out)])
+        assert out.is_file()
+    except SystemExit as refusal:  # a smoke-trained SDF may have no zero level set: said, no file
+        assert method == "virdo" and "no mesh for object 1" in str(refusal) and not out.exists()
     cli.main(["evaluate", "--run", str(run), "--points", "300"])
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["method"] == method
