@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
+import numpy as np
 from tqdm import tqdm
 
 from ssd_jax import methods, scoring
@@ -312,11 +313,18 @@ def kept_methods(out_dir: Path, identity: dict, rerun: Sequence[str]) -> dict:
 
 
 def load_meshes(out_dir: Path, entry: dict) -> dict:
-    """The meshes a kept entry exported, by scene key."""
+    """The reconstructions a kept entry exported, by scene key: meshes, and point clouds (the
+    nearest baseline's) as ``SurfacePoints`` (their normals are not exported: zeros)."""
     import trimesh
 
-    return {(e["object_id"], e["deform_id"]): trimesh.load(out_dir / e["mesh"], force="mesh")
-            for e in entry["per_scene"]}
+    loaded = {}
+    for e in entry["per_scene"]:
+        shape = trimesh.load(out_dir / e["mesh"], process=False)
+        if isinstance(shape, trimesh.PointCloud):
+            points = np.asarray(shape.vertices, np.float32)
+            shape = methods.SurfacePoints(points, np.zeros_like(points))
+        loaded[(e["object_id"], e["deform_id"])] = shape
+    return loaded
 
 
 def run_split(experiment: str, split_name: str, split, settings: Settings, out_dir: Path,

@@ -429,3 +429,18 @@ def test_smoke_report(smoke_results):
         assert heading in page
     highest = documents["force_gen"]["methods"]["ssd"]
     assert f"1.993 ± 1.21 | {highest['cd_mean']:.4g} ± {highest['cd_std']:.4g}" in page
+
+
+def test_point_cloud_reconstructions_are_exported_and_read_back_as_points(tmp_path):
+    from ssd_jax.methods import SurfacePoints
+
+    points = np.random.default_rng(0).uniform(-1, 1, (50, 3)).astype(np.float32)
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    entries = [{"object_id": 0, "deform_id": 3, "cd": 1.0}, {"object_id": 1, "deform_id": None, "cd": 2.0}]
+    exported = common.export_meshes("nearest", entries, {(0, 3): SurfacePoints(points, points), (1, None): mesh},
+                                    tmp_path)
+    loaded = common.load_meshes(tmp_path, {"per_scene": exported})
+    assert isinstance(loaded[(0, 3)], SurfacePoints)
+    np.testing.assert_allclose(loaded[(0, 3)].points, points)
+    assert len(loaded[(1, None)].faces) == len(mesh.faces)
+    assert [e["watertight"] for e in exported] == [False, True]
