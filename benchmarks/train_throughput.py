@@ -215,14 +215,15 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
 
 
 def _dataset(path: str | None, quick: bool) -> tuple[Dataset, str]:
-    if path is not None:
-        return load(path), str(path)
+    """The benchmark's data and its name in the results (no path of this machine)."""
     from ssd_jax import sim
 
+    if path is not None:
+        return load(path), sim.portable_data_path(path)
     if quick:
         return sim.generate("tiny", progress=False), "simulator preset 'tiny' (in memory)"
     default = sim.default_dataset_path("paper")
-    return load(default), str(default)
+    return load(default), sim.portable_data_path(default)
 
 
 def main(argv=None) -> dict:

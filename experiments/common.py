@@ -35,7 +35,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ssd_jax import methods, scoring
+from ssd_jax import methods, scoring, sim
 from ssd_jax.data import Dataset, Scene, load
 from ssd_jax.io import export_mesh, write_json, write_text
 from ssd_jax.methods import TrainedModel
@@ -128,34 +128,7 @@ def method_names(choice: str) -> tuple[str, ...]:
 
 def default_data_path(preset: ExperimentPreset) -> Path:
     """The simulator's cached dataset for the preset, generated on first use."""
-    from ssd_jax import sim
-
     return Path(sim.default_dataset_path(preset.data_preset))
-
-
-CACHE_PREFIX = "$SSD_JAX_CACHE/"  # how a dataset of the simulator's cache is named in results
-
-
-def portable_data_path(path: Path) -> str:
-    """How results name a dataset, without this machine's paths: ``$SSD_JAX_CACHE/<file>`` for
-    the simulator's cache, a path relative to the working directory for a file below it, else
-    the absolute path."""
-    from ssd_jax import sim
-
-    path = Path(path).resolve()
-    for root, prefix in ((Path(sim.cache_directory()).resolve(), CACHE_PREFIX), (Path.cwd().resolve(), "")):
-        if path.is_relative_to(root):
-            return prefix + path.relative_to(root).as_posix()
-    return str(path)
-
-
-def resolve_data_path(name: str) -> Path:
-    """The file a ``portable_data_path`` name (or any path) stands for on this machine."""
-    from ssd_jax import sim
-
-    if name.startswith(CACHE_PREFIX):
-        return Path(sim.cache_directory()) / name[len(CACHE_PREFIX):]
-    return Path(name).resolve()
 
 
 def load_dataset(path: Path) -> Dataset:
@@ -216,7 +189,8 @@ def score_method(name: str, scenes: Sequence[Scene], outputs: Sequence, settings
     bar = tqdm(total=len(scenes), desc=f"score {name}", unit="scene", disable=not settings.progress)
 
     def keep(scene, reconstruction, entry):
-        scored[scene.key] = reconstruction
+        if "reason" not in entry:
+            scored[scene.key] = reconstruction
         bar.update(1)
 
     with bar:
@@ -306,7 +280,7 @@ def kept_methods(out_dir: Path, identity: dict, rerun: Sequence[str]) -> dict:
     if not path.is_file():
         return {}
     previous = json.loads(path.read_text())
-    same_data = resolve_data_path(previous.get("data", "")) == resolve_data_path(identity["data"])
+    same_data = sim.resolve_data_path(previous.get("data", "")) == sim.resolve_data_path(identity["data"])
     if not same_data or any(previous.get(key) != value for key, value in identity.items() if key != "data"):
         return {}
     return {name: entry for name, entry in previous["methods"].items() if name not in rerun}
@@ -351,7 +325,7 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
     started_at, started = now_iso(), time.perf_counter()
     identity = {"experiment": experiment, "split": split_name, "options": options,
                 "preset": settings.preset.name, "seed": settings.seed,
-                "data": portable_data_path(settings.data_path)}
+                "data": sim.portable_data_path(settings.data_path)}
     kept = kept_methods(out_dir, identity, settings.methods)
     runs = {name: run_method(name, split, settings, out_dir, groups) for name in settings.methods}
     metrics = {name: kept[name] if name in kept else runs[name].metrics

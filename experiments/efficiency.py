@@ -30,7 +30,7 @@ from pathlib import Path
 import jax
 
 from experiments import common, tables
-from ssd_jax import methods
+from ssd_jax import methods, sim
 from ssd_jax.io import write_json, write_text
 from ssd_jax.methods import ReconstructionFailure
 
@@ -98,7 +98,7 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
         split_name, options, seed = "known", {}, settings.seed
         run_dir, preset, source = out_dir / "runs" / method, settings.preset.name, None
     else:
-        data_path, split_name, options = common.resolve_data_path(run["data"]), run["split"], run["options"]
+        data_path, split_name, options = sim.resolve_data_path(run["data"]), run["split"], run["options"]
         seed, run_dir, preset, source = run["seed"], Path(run["run_dir"]), run["preset"], run
     split = common.make_split(split_name, common.load_dataset(data_path), **options)
     model = module.fit(split.train, run_dir, preset=preset, seed=seed,
@@ -123,7 +123,7 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
         "run_dir": str(run_dir),
         "source_metrics": None if source is None else source["metrics"],
         "source_split": split_name,
-        "data": common.portable_data_path(data_path),
+        "data": sim.portable_data_path(data_path),
         "num_train_scenes": len(split.train.scenes),
     }
 

@@ -46,7 +46,7 @@ def parse_override(text: str) -> tuple[str, object]:
     return key, type(default)(value)
 
 
-def split_of(name: str, dataset, settings: common.Settings) -> tuple[str, dict]:
+def split_of(name: str, settings: common.Settings) -> tuple[str, dict]:
     """(split name for ``splits.make``, its options) of a --split choice."""
     if name == "known":
         return "known", {}
@@ -56,18 +56,14 @@ def split_of(name: str, dataset, settings: common.Settings) -> tuple[str, dict]:
     return name, force_gen.split_options(name, settings)
 
 
-def validation_options(split_name: str, options: dict, settings: common.Settings) -> dict:
-    """The options ``splits.validation`` takes: the split's own, with the preset's count."""
-    return {**options, "num_withheld": settings.preset.num_withheld}
-
-
 def run(args: argparse.Namespace) -> dict:
     """Trains one setting on the carved training set; returns the ablation row written."""
     settings = common.settings_from_args(args)
     dataset = common.load_dataset(settings.data_path)
-    split_name, options = split_of(args.split, dataset, settings)
+    split_name, options = split_of(args.split, settings)
     split = common.make_split(split_name, dataset, **options)
-    carved = splits.validation(split_name, split.train, **validation_options(split_name, options, settings))
+    # The split's own options, with the preset's count sizing the validation set.
+    carved = splits.validation(split_name, split.train, **{**options, "num_withheld": settings.preset.num_withheld})
     overrides = dict(args.set)
     config = configs.preset(settings.preset.name, seed=settings.seed, **overrides)
     name = args.name or (",".join(f"{k}={v}" for k, v in overrides.items()) or "preset")

@@ -158,7 +158,9 @@ def score_all(results: Sequence, scenes: Sequence[Scene], num_points: int = EVAL
 
     ``per_scene`` entries: object_id, deform_id and the metrics; ``failures``:
     object_id, deform_id, reason. ``on_scored(scene, reconstruction, entry)``
-    is called for every successful scene (the harness exports meshes there).
+    is called for every scene, after it is scored, with its per_scene entry or,
+    for a failure, its failures entry (the harness keeps meshes and moves a
+    progress bar there).
     """
     if len(results) != len(scenes):
         raise ValueError(f"{len(results)} results for {len(scenes)} scenes")
@@ -167,12 +169,13 @@ def score_all(results: Sequence, scenes: Sequence[Scene], num_points: int = EVAL
         key = {"object_id": scene.object_id, "deform_id": scene.deform_id}
         metrics = score(result, scene, num_points, seed)
         if isinstance(metrics, ReconstructionFailure):
-            failures.append({**key, "reason": metrics.reason})
-            continue
-        entry = {**key, **metrics}
+            entry = {**key, "reason": metrics.reason}
+            failures.append(entry)
+        else:
+            entry = {**key, **metrics}
+            per_scene.append(entry)
         if on_scored is not None:
             on_scored(scene, result, entry)
-        per_scene.append(entry)
     return per_scene, failures
 
 

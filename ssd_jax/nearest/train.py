@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import io as bytes_io
+import json
 import time
 from pathlib import Path
 
@@ -112,8 +113,6 @@ def fit_library(train: Dataset, out_dir: str | Path, config: NearestConfig) -> T
 
 def load_run(out_dir: str | Path) -> TrainedModel:
     """A run written by ``fit_library``."""
-    import json
-
     out_dir = Path(out_dir)
     record = json.loads((out_dir / CONFIG_FILE).read_text())
     config = NearestConfig(**record["nearest"])

@@ -6,6 +6,11 @@ returns the cached ``.npz``, generating it on first use. Command line:
 ``python -m ssd_jax.sim --out PATH [--preset ...] [--seed N] [--preview DIR]``.
 """
 
-from ssd_jax.sim.dataset import PRESETS, cache_directory, default_dataset_path, generate, simulate
+from ssd_jax.sim.dataset import (
+    PRESETS, cache_directory, default_dataset_path, generate, portable_data_path, resolve_data_path, simulate,
+)
 
-__all__ = ["PRESETS", "cache_directory", "default_dataset_path", "generate", "simulate"]
+__all__ = [
+    "PRESETS", "cache_directory", "default_dataset_path", "generate", "portable_data_path", "resolve_data_path",
+    "simulate",
+]

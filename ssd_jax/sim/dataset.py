@@ -311,6 +311,27 @@ def cache_file_name(preset: str, seed: int) -> str:
     return f"sim_{preset}_seed{seed}_v{GENERATOR_VERSION}.npz"
 
 
+CACHE_PREFIX = "$SSD_JAX_CACHE/"  # how results name a dataset of the cache
+
+
+def portable_data_path(path: str | os.PathLike) -> str:
+    """How results name a dataset, without this machine's paths: ``$SSD_JAX_CACHE/<file>`` for
+    a file of the cache, a path relative to the working directory for a file below it, else
+    the absolute path."""
+    path = Path(path).resolve()
+    for root, prefix in ((cache_directory().resolve(), CACHE_PREFIX), (Path.cwd().resolve(), "")):
+        if path.is_relative_to(root):
+            return prefix + path.relative_to(root).as_posix()
+    return str(path)
+
+
+def resolve_data_path(name: str) -> Path:
+    """The file a ``portable_data_path`` name (or any path) stands for on this machine."""
+    if name.startswith(CACHE_PREFIX):
+        return cache_directory() / name[len(CACHE_PREFIX):]
+    return Path(name).resolve()
+
+
 def default_dataset_path(preset: str = "paper", seed: int = 0) -> Path:
     """The cached ``.npz`` of a preset and seed, generated (and written atomically) on first use."""
     get_preset(preset)
