@@ -17,6 +17,16 @@ Padded clouds carry boolean masks (True = a real point). A masked-out point of
 A does not enter the mean, a masked-out point of B is never a nearest
 neighbour. Every cloud must have at least one real point.
 
+``near_chamfer_distance(a, b)`` is the training loss's fast form for clouds of
+up to a few thousand points: the whole distance grid at once, each point's
+neighbour found by one float-ordered integer minimum (the neighbour's index
+packed into the distances' lowest mantissa bits, since XLA:CPU runs ``argmin``
+about ten times slower than ``min``), and the squared distance to that
+neighbour recomputed exactly. The neighbour it picks may be any point within
+a relative 2^(bits - 23) of the nearest distance (bits = the index's width,
+9 for 512 points: 6e-5), so its value is at most that much above the exact
+one, and its gradient is the nearest-neighbour gradient of the point it picked.
+
 ``chamfer_distance_kdtree(a, b)`` is the same distance for evaluation, on the
 host: exact nearest neighbours from a k-d tree (SciPy) in float64, no
 gradient, about a hundred times faster than the dense search for the
@@ -130,6 +140,40 @@ def chamfer_distance(
     """
     forward = one_way(a, b, a_mask, b_mask, chunk_size)
     backward = one_way(b, a, b_mask, a_mask, chunk_size)
+    return 0.5 * (forward + backward)
+
+
+def _near_index(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(n,) int32 index into ``b`` of a point within 2^(bits - 23) (relative) of each point of ``a``'s nearest.
+
+    Squared distances are non-negative floats, so their bit patterns order like
+    the floats; the index replaces the lowest ``bits`` mantissa bits and one
+    integer minimum gives a near-nearest point and its index together.
+    """
+    a = jax.lax.stop_gradient(a)
+    b = jax.lax.stop_gradient(b)
+    bits = max(1, (b.shape[0] - 1).bit_length())
+    sq_dist = sum((a[:, None, k] - b[None, :, k]) ** 2 for k in range(a.shape[1]))  # (n, m)
+    key = jax.lax.bitcast_convert_type(sq_dist, jnp.int32)
+    low = (1 << bits) - 1
+    key = (key & ~low) | jnp.arange(b.shape[0], dtype=jnp.int32)[None, :]
+    return jnp.min(key, axis=1) & low
+
+
+def near_chamfer_distance(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``chamfer_distance(a, b)`` of small unmasked clouds, up to a relative 2^(bits - 23) (module docstring).
+
+    Args:
+      a: (n, 3) float32, n up to a few thousand (the (n, m) grid is held at once).
+      b: (m, 3) float32, m < 2^16.
+
+    Returns:
+      scalar, differentiable in ``a`` and ``b``; vmap over a leading axis for batches.
+    """
+    if max(a.shape[0], b.shape[0]) >= 1 << 16:
+        raise ValueError(f"near_chamfer_distance is for clouds under 65536 points, got {a.shape[0]} and {b.shape[0]}")
+    forward = jnp.mean(jnp.sum((a - b[_near_index(a, b)]) ** 2, axis=-1))
+    backward = jnp.mean(jnp.sum((b - a[_near_index(b, a)]) ** 2, axis=-1))
     return 0.5 * (forward + backward)
 
 

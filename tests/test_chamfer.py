@@ -250,3 +250,47 @@ def test_kdtree_evaluation_equals_dense_search_on_large_clouds():
 def test_kdtree_evaluation_refuses_empty_or_misshapen_clouds(shapes):
     with pytest.raises(ValueError, match="non-empty"):
         chamfer.chamfer_distance_kdtree(np.zeros(shapes[0]), np.zeros(shapes[1]))
+
+
+near_chamfer = jax.jit(chamfer.near_chamfer_distance)
+NEAR_RTOL = 2.0 ** (max(NUM_A, NUM_B - 1).bit_length() - 23)  # the documented bound for 9 points
+
+
+@SETTINGS
+@given(clouds(NUM_A), clouds(NUM_B))
+def test_near_chamfer_is_within_its_bound_of_the_reference(a, b):
+    reference = brute_chamfer(a, b)
+    value = float(near_chamfer(a, b))
+    assert reference - 1e-7 <= value <= reference * (1 + 2 * NEAR_RTOL) + 1e-7
+
+
+def test_near_chamfer_gradient_is_the_nearest_neighbour_gradient():
+    rng = np.random.default_rng(1)
+    a, b = rng.uniform(-1, 1, (300, 3)), rng.uniform(-1, 1, (500, 3))
+    sq_dist = ((a[:, None] - b[None]) ** 2).sum(-1)
+    expected_a, expected_b = np.zeros_like(a), np.zeros_like(b)
+    for src, dst, grad_src, grad_dst, dist in ((a, b, expected_a, expected_b, sq_dist),
+                                                (b, a, expected_b, expected_a, sq_dist.T)):
+        nearest = dist.argmin(1)
+        step = (src - dst[nearest]) / len(src)  # 0.5 * 2 (x - y) / n for each one-way mean
+        grad_src += step
+        np.add.at(grad_dst, nearest, -step)
+    grad_a, grad_b = jax.grad(chamfer.near_chamfer_distance, argnums=(0, 1))(
+        a.astype(np.float32), b.astype(np.float32))
+    np.testing.assert_allclose(grad_a, expected_a, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(grad_b, expected_b, rtol=1e-4, atol=1e-7)
+
+
+def test_near_chamfer_handles_repeated_points_and_batches():
+    rng = np.random.default_rng(2)
+    b = rng.uniform(-1, 1, (4, 64, 3)).astype(np.float32)
+    a = b[:, rng.integers(0, 64, 40)]  # draws with replacement: every point of a is in b, some twice
+    assert np.allclose(jax.vmap(chamfer.near_chamfer_distance)(a, a), 0.0)
+    batched = jax.jit(jax.vmap(chamfer.near_chamfer_distance))(a, b)
+    expected = [brute_chamfer(x, y) for x, y in zip(a, b)]
+    np.testing.assert_allclose(batched, expected, rtol=1e-4)
+
+
+def test_near_chamfer_refuses_clouds_too_large_for_the_packed_index():
+    with pytest.raises(ValueError, match="under 65536"):
+        chamfer.near_chamfer_distance(np.zeros((1 << 16, 3), np.float32), np.zeros((4, 3), np.float32))

@@ -4,7 +4,8 @@
 
   L_vec   mean over query points x (on- and off-surface) of
           ||x + OD(x) - p*||^2, p* the closest surface point (``closest``)
-  L_CD    two-way Chamfer (``ssd_jax.chamfer.chamfer_distance``) between the
+  L_CD    two-way Chamfer (``ssd_jax.chamfer.near_chamfer_distance``, the fast
+          form of the training-size clouds) between the
           displaced template vertices (what gets rendered) and the GT surface
   L_alpha mean(alpha^2) over every object code
   L_w     mean(w^2) over OD's weights: its kernels and its conditioned
@@ -22,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ssd_jax.chamfer import chamfer_distance
+from ssd_jax.chamfer import near_chamfer_distance
 from ssd_jax.data.packing import draw_with_replacement
 from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig
@@ -79,7 +80,7 @@ def loss(params, config: SSDConfig, scenes: dict, template: jax.Array, key: jax.
     moved_query = query + displacement[:, : config.query_points]
     moved_vertices = vertices + displacement[:, config.query_points :]
     l_vec = jnp.mean(jnp.sum((moved_query - target) ** 2, axis=-1))
-    l_cd = jnp.mean(jax.vmap(chamfer_distance)(moved_vertices, surface))
+    l_cd = jnp.mean(jax.vmap(near_chamfer_distance)(moved_vertices, surface))
     l_alpha = jnp.mean(params["alpha"] ** 2)
     od_layers = [*params["od"]["hidden"], params["od"]["output"]]
     kernel_sq = sum(jnp.sum(layer["kernel"] ** 2) for layer in od_layers)
