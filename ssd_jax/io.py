@@ -1,4 +1,4 @@
-"""Writing files the project owns: atomic writes, JSON documents and markdown tables.
+"""Writing files the project owns: atomic writes, JSON documents and markdown tables; reading JSON back.
 
 An existing file is either left as it was (the write failed or was
 interrupted) or replaced whole; it is never half-written. A new file gets the
@@ -8,6 +8,7 @@ private 0600 of a temporary file.
     write_atomically(path, lambda stream: stream.write(b"..."))
     write_json(document, path)        # indented, strict JSON (NaN refused), atomic
     write_text(text, path)            # atomic
+    read_json(path)                   # the document; ValueError naming the file if it is not JSON
     markdown_table(header, rows)      # GitHub-flavoured; floats to 4 significant digits
 """
 
@@ -54,6 +55,21 @@ def write_json(document: Any, path: str | os.PathLike, sort_keys: bool = False) 
     """Writes ``document`` as indented strict JSON (a NaN or inf raises ValueError), atomically."""
     text = json.dumps(document, indent=2, allow_nan=False, sort_keys=sort_keys) + "\n"
     return write_text(text, path)
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """The JSON document in ``path``; ValueError naming the file, line and column when it is not
+    valid UTF-8 JSON (a hand-edited record, say), OSError when it cannot be read."""
+    path = Path(path)
+    data = path.read_bytes()
+    try:
+        return json.loads(data.decode("utf-8"))
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error.msg} at line {error.lineno}, "
+                         f"column {error.colno})") from None
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON (not UTF-8 text: {error.reason} at byte "
+                         f"{error.start})") from None
 
 
 def format_cell(value: Any) -> str:
