@@ -13,17 +13,30 @@ Layout (DESIGN.md, "VIRDO pickle layout"; VIRDO's public dataset readme)::
 
 ``train`` and ``test`` hold the same scenes with different query points.
 
-Reading. A pickle can run arbitrary code, so the file is read by a restricted
-``pickle.Unpickler`` whose ``find_class`` resolves only the few globals that
-rebuild CPU torch tensors (``torch._utils._rebuild_tensor_v2``,
-``torch.storage._load_from_bytes``, ``collections.OrderedDict``,
-``_codecs.encode`` for protocol-2 bytes, numpy scalars); every other global is
-refused with a ``DataError`` naming the file and the global, before anything
-from the file runs. Each tensor's storage is a nested legacy ``torch.save``
-stream; torch's own ``_load_from_bytes`` opens it with ``weights_only=False``,
-so it is replaced by a loader that uses torch's restricted
-(``weights_only=True``) unpickler. Files written by ``torch.save`` (zip or
-legacy) are likewise read with ``torch.load(weights_only=True)`` only.
+Reading. A pickle can run arbitrary code and can make a small file cost
+unbounded memory, time or a crash, so no file is given to ``pickle`` or
+``torch.load``. ``ssd_jax.data.restricted_pickle`` interprets the opcodes
+itself and builds plain data only; the globals it resolves are the few that
+rebuild CPU tensors (``torch._utils._rebuild_tensor_v2``,
+``torch.storage._load_from_bytes``, an empty ``collections.OrderedDict``,
+``_codecs.encode`` for protocol-2 bytes, numeric numpy dtypes and scalars,
+torch's storage types inside torch.save files). Any other global, BUILD
+(``__setstate__``) on anything but a numpy dtype, and any opcode that creates
+objects is refused with a ``DataError`` naming the file, before anything from
+the file runs. Files written by ``torch.save`` (zip or legacy format) and the
+legacy stream inside each pickled tensor storage are parsed by this module with
+the same interpreter. Limits:
+
+- nesting: at most ``MAX_DEPTH`` (32) containers deep (VIRDO's layout needs 7);
+- expansion: every value, with each memo reference counted as a copy, at most
+  ``MAX_EXPANSION`` (4) times the file size plus ``EXPANSION_ALLOWANCE`` (1 MiB);
+  the layout's own files reach 1x (2x when ``train`` and ``test`` share scenes);
+- sizes: every length field, storage element count and zip record size must fit
+  in the bytes the file actually has left;
+- tensors: a view of at most ``MAX_TENSOR_DIMS`` (8) dimensions inside its
+  storage, no stride 0 on a dimension longer than 1, no two elements in one
+  place (dimensions sorted by stride each step over the span of the smaller
+  ones), numeric dtypes only, little-endian.
 
 The layout has no closest points and no separate evaluation cloud, so both are
 derived from the on-surface query points (sdf == 0): ``surface`` is the
@@ -42,11 +55,12 @@ Reading and writing tensors needs torch: ``pip install -e '.[virdo]'``.
 from __future__ import annotations
 
 import codecs
-import collections
+import dataclasses
 import io
+import mmap
 import os
 import pickle
-import warnings
+import reprlib
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -56,6 +70,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from ssd_jax.io import write_atomically
+from ssd_jax.data.restricted_pickle import RestrictedUnpickler
 from ssd_jax.data.scene import DataError, Dataset, Scene, scene_label
 
 SPLITS = ("train", "test")
@@ -63,7 +78,22 @@ NOMINAL_KEY = "nominal"
 SUFFIXES = (".pickle", ".pkl")
 PICKLE_PROTOCOL = 4  # readable by VIRDO's Python 3.8 environment
 TORCH_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C  # first record of a legacy torch.save file
+TORCH_LEGACY_PROTOCOL = 1001  # second record of a legacy torch.save file
 INSTALL_HINT = "pip install -e '.[virdo]'"
+
+MAX_DEPTH = 32
+MAX_EXPANSION = 4
+EXPANSION_ALLOWANCE = 1 << 20
+MAX_TENSOR_DIMS = 8
+MAX_LAYOUT_NUMBER = 2**48  # offsets, sizes and strides above this cannot describe a file's storage
+STORAGE_DTYPES = {  # torch storage type -> torch dtype name
+    "DoubleStorage": "float64", "FloatStorage": "float32", "HalfStorage": "float16",
+    "LongStorage": "int64", "IntStorage": "int32", "ShortStorage": "int16",
+    "CharStorage": "int8", "ByteStorage": "uint8",
+}
+NUMPY_SCALAR_MODULES = ("numpy.core.multiarray", "numpy._core.multiarray")
+_brief = reprlib.Repr()
+_brief.maxstring = _brief.maxother = 60
 
 
 def _import_torch(path: Path):
@@ -84,140 +114,305 @@ def _refusal(path: Path, what: str) -> DataError:
     )
 
 
-class _TensorOnlyUnpickler(pickle.Unpickler):
-    """An unpickler that resolves only the globals needed to rebuild CPU torch tensors."""
+def _is_int(value) -> bool:
+    return type(value) is int
 
-    def __init__(self, stream, path: Path, torch):
-        super().__init__(stream)
+
+def _view_problem(numel: int, offset: int, size: tuple, stride: tuple) -> str | None:
+    """Why a (size, stride, offset) view of a storage of ``numel`` elements is refused, or None.
+
+    torch would silently grow the storage for a view that reads past it (an
+    allocation the file controls), and a stride-0 or overlapping view repeats
+    stored elements (a small file standing for a huge array).
+    """
+    if len(size) != len(stride):
+        return f"with {len(size)} sizes but {len(stride)} strides"
+    if len(size) > MAX_TENSOR_DIMS:
+        return f"with {len(size)} dimensions (at most {MAX_TENSOR_DIMS})"
+    if not all(0 <= v <= MAX_LAYOUT_NUMBER for v in (offset, *size, *stride)):
+        return f"with offset {offset} and stride {stride} (negative or beyond any storage)"
+    if 0 in size and offset <= numel:
+        return None
+    span = 0  # last element reached by the dimensions taken so far
+    for step, count in sorted((s, n) for n, s in zip(size, stride) if n > 1):
+        if step == 0:
+            return f"with stride 0 on a dimension of {count} elements (one element repeated)"
+        if step <= span:
+            return f"with stride {stride}, whose elements overlap"
+        span += (count - 1) * step
+    if offset + span >= numel:
+        return f"with stride {stride} and offset {offset}, outside its storage of {numel} elements"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class _StorageType:
+    """A torch storage class named in a persistent id, e.g. torch.FloatStorage."""
+
+    name: str
+    dtype: Any  # torch.dtype
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Storage:
+    """A tensor's flat storage: ``flat`` (numel,) torch tensor sharing ``data``, bytes from the file."""
+
+    data: bytearray
+    flat: Any  # torch.Tensor
+
+    @property
+    def numel(self) -> int:
+        return self.flat.numel()
+
+
+class _TensorFileReader:
+    """Reads one file (plain pickle, legacy or zip torch.save) into plain data and CPU tensors."""
+
+    def __init__(self, path: Path, torch):
         self._path = path
         self._torch = torch
-        self._allowed = {
+        self._size = path.stat().st_size
+        self._max_weight = MAX_EXPANSION * self._size + EXPANSION_ALLOWANCE
+        storage_types = {
+            ("torch", name): _StorageType(name, getattr(torch, dtype)) for name, dtype in STORAGE_DTYPES.items()
+        }
+        data_globals = {
             ("torch._utils", "_rebuild_tensor_v2"): self._rebuild_tensor,
-            ("torch.storage", "_load_from_bytes"): self._load_storage,
-            ("collections", "OrderedDict"): collections.OrderedDict,
+            ("collections", "OrderedDict"): self._empty_ordered_dict,
             ("_codecs", "encode"): self._latin1_bytes,
             ("numpy", "dtype"): self._numeric_dtype,
-            ("numpy.core.multiarray", "scalar"): self._numpy_scalar,
-            ("numpy._core.multiarray", "scalar"): self._numpy_scalar,
+            **{(module, "scalar"): self._numpy_scalar for module in NUMPY_SCALAR_MODULES},
         }
+        self._pickle_globals = {**data_globals, ("torch.storage", "_load_from_bytes"): self._load_storage}
+        self._torch_save_globals = {**data_globals, **storage_types}
+        self._storage_stream_globals = storage_types
 
-    def find_class(self, module: str, name: str):
+    def refusal(self, what: str) -> DataError:
+        return _refusal(self._path, what)
+
+    def read(self) -> Any:
+        """The file's data, tensors rebuilt on the CPU."""
+        if self._size == 0:
+            raise DataError(f"{self._path}: empty file (0 bytes), not a pickle")
+        if zipfile.is_zipfile(self._path):
+            return self._read_zip()
+        with open(self._path, "rb") as file, mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ) as stream:
+            data = self._unpickle(stream, self._pickle_globals)
+            if _is_int(data) and data == TORCH_LEGACY_MAGIC:
+                data = self._read_legacy(stream, self._size, self._torch_save_globals)
+            if stream.tell() != self._size:
+                raise DataError(f"{self._path}: {self._size - stream.tell()} bytes after the end of the pickle")
+        return data
+
+    def _unpickle(self, stream: io.BytesIO | mmap.mmap, table: dict, persistent_load=None) -> Any:
+        def find_global(module: str, name: str):
+            if (module, name) not in table:
+                raise self.refusal(f"global '{module}.{name}'")
+            return table[(module, name)]
+
+        return RestrictedUnpickler(
+            self._path, find_global, self.refusal, MAX_DEPTH, self._max_weight,
+            persistent_load=persistent_load, build=self._build_dtype,
+        ).load(stream)
+
+    # torch.save formats
+    def _storage_pid(self, pid, length: int) -> tuple[_StorageType, str, int]:
+        """(type, key, numel) of a persistent id ('storage', type, key, location, numel[, None])."""
+        well_formed = (
+            type(pid) is tuple
+            and len(pid) == length
+            and pid[0] == "storage"
+            and isinstance(pid[1], _StorageType)
+            and type(pid[2]) is str
+            and type(pid[3]) is str
+            and _is_int(pid[4])
+            and 0 <= pid[4] <= MAX_LAYOUT_NUMBER
+            and pid[5:] in ((), (None,))
+        )
+        if not well_formed:
+            raise self.refusal(f"a persistent id {_brief.repr(pid)}")
+        return pid[1], pid[2], pid[4]
+
+    def _allocate(self, storage_type: _StorageType, numel: int) -> _Storage:
+        data = bytearray(numel * storage_type.dtype.itemsize)
+        flat = self._torch.frombuffer(data, dtype=storage_type.dtype) if numel else self._torch.empty(
+            0, dtype=storage_type.dtype
+        )
+        return _Storage(data, flat)
+
+    def _read_legacy(self, stream: io.BytesIO | mmap.mmap, end: int, table: dict) -> Any:
+        """The object of a legacy torch.save stream (``end`` bytes) whose magic-number record was just read.
+
+        Records: protocol, system info, the object (storages as persistent ids),
+        the storage keys, then per key an int64 element count and the raw elements.
+        """
+        protocol = self._unpickle(stream, {})
+        if not _is_int(protocol) or protocol != TORCH_LEGACY_PROTOCOL:
+            raise DataError(f"{self._path}: legacy torch.save protocol {_brief.repr(protocol)}, "
+                            f"expected {TORCH_LEGACY_PROTOCOL}")
+        system = self._unpickle(stream, {})
+        if not isinstance(system, dict) or system.get("little_endian") is not True:
+            raise DataError(f"{self._path}: a torch.save stream that is not little-endian")
+        storages: dict[str, _Storage] = {}
+
+        def persistent_load(pid):
+            storage_type, key, numel = self._storage_pid(pid, 6)
+            if key not in storages:
+                declared = sum(len(s.data) + 8 for s in storages.values()) + numel * storage_type.dtype.itemsize
+                if declared > end - stream.tell():
+                    raise DataError(
+                        f"{self._path}: storage '{key}' declares {numel} elements, more than the "
+                        f"{end - stream.tell()} bytes left in the stream hold"
+                    )
+                storages[key] = self._allocate(storage_type, numel)
+            storage = storages[key]
+            if storage.flat.dtype != storage_type.dtype or storage.numel != numel:
+                raise DataError(f"{self._path}: storage '{key}' declared twice with different types or sizes")
+            return storage, len(storage.data)
+
+        value = self._unpickle(stream, table, persistent_load)
+        keys = self._unpickle(stream, {})
+        if not (isinstance(keys, list) and all(type(k) is str for k in keys)
+                and len(keys) == len(storages) and set(keys) == set(storages)):
+            raise DataError(f"{self._path}: storage keys {_brief.repr(keys)} do not match the "
+                            f"{len(storages)} storages the stream uses")
+        for key in keys:
+            storage = storages[key]
+            numel = int.from_bytes(self._read_exactly(stream, 8), "little", signed=True)
+            if numel != storage.numel:
+                raise DataError(f"{self._path}: storage '{key}' holds {numel} elements, declared {storage.numel}")
+            storage.data[:] = self._read_exactly(stream, len(storage.data))
+        return value
+
+    def _read_exactly(self, stream: io.BytesIO | mmap.mmap, count: int) -> bytes:
+        data = stream.read(count)
+        if len(data) != count:
+            raise DataError(f"{self._path}: not a readable pickle (a storage ends {count - len(data)} bytes "
+                            f"early, at byte {stream.tell()})")
+        return data
+
+    def _record(self, archive: zipfile.ZipFile, name: str) -> tuple[zipfile.ZipInfo, io.BytesIO]:
+        """A zip record and its content; its declared size must fit in the file."""
         try:
-            return self._allowed[(module, name)]
+            info = archive.getinfo(name)
         except KeyError:
-            raise _refusal(self._path, f"global '{module}.{name}'") from None
+            raise DataError(f"{self._path}: torch.save archive has no record '{name}'") from None
+        if info.file_size > self._size:
+            raise DataError(f"{self._path}: zip record '{name}' declares {info.file_size} bytes, "
+                            f"more than the file's {self._size}")
+        return info, io.BytesIO(archive.read(info))
 
-    def persistent_load(self, pid):
-        raise _refusal(self._path, f"persistent id {pid!r}")
+    def _read_zip(self) -> Any:
+        """A zip torch.save file: '<name>/data.pkl' with storages in '<name>/data/<key>'."""
+        with zipfile.ZipFile(self._path) as archive:
+            records = [n for n in archive.namelist() if n.endswith("/data.pkl") and n.count("/") == 1]
+            if len(records) != 1:
+                raise DataError(f"{self._path}: a torch.save archive holds one '<name>/data.pkl', "
+                                f"found {len(records)}")
+            prefix = records[0][: -len("data.pkl")]
+            if prefix + "byteorder" in archive.namelist():
+                _, stream = self._record(archive, prefix + "byteorder")
+                if stream.getvalue() != b"little":
+                    raise DataError(f"{self._path}: a torch.save archive that is not little-endian")
+            storages: dict[str, _Storage] = {}
 
-    def _load_storage(self, data: bytes):
-        """Opens a tensor's nested legacy torch.save stream with torch's restricted unpickler."""
-        if not isinstance(data, bytes):
-            raise _refusal(self._path, f"a tensor storage of type {type(data).__name__}")
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # TypedStorage deprecation
-                storage = self._torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
-        except pickle.UnpicklingError as error:
-            raise _refusal(self._path, f"a tensor storage ({error})") from None
-        if not isinstance(storage, self._torch.storage.TypedStorage):
-            raise _refusal(self._path, f"a tensor storage that is a {type(storage).__name__}")
+            def persistent_load(pid):
+                storage_type, key, numel = self._storage_pid(pid, 5)
+                if key not in storages:
+                    info, stream = self._record(archive, f"{prefix}data/{key}")
+                    if info.file_size != numel * storage_type.dtype.itemsize:
+                        raise DataError(
+                            f"{self._path}: zip record '{info.filename}' holds {info.file_size} bytes, "
+                            f"its storage declares {numel} {storage_type.name} elements"
+                        )
+                    storages[key] = self._allocate(storage_type, numel)
+                    storages[key].data[:] = stream.getbuffer()
+                storage = storages[key]
+                if storage.flat.dtype != storage_type.dtype or storage.numel != numel:
+                    raise DataError(f"{self._path}: storage '{key}' declared twice with different types or sizes")
+                return storage, len(storage.data)
+
+            info, stream = self._record(archive, records[0])
+            data = self._unpickle(stream, self._torch_save_globals, persistent_load)
+            if stream.tell() != info.file_size:
+                raise DataError(f"{self._path}: {info.file_size - stream.tell()} bytes after the end of '{records[0]}'")
+        return data
+
+    # the globals a file may call
+    def _load_storage(self, data) -> _Storage:
+        """torch.storage._load_from_bytes: a storage from its nested legacy torch.save stream."""
+        if type(data) is not bytes:
+            raise self.refusal(f"a tensor storage of type {type(data).__name__}")
+        stream = io.BytesIO(data)
+        magic = self._unpickle(stream, {})
+        if not _is_int(magic) or magic != TORCH_LEGACY_MAGIC:
+            raise self.refusal("a tensor storage that is not a torch.save stream")
+        storage = self._read_legacy(stream, len(data), self._storage_stream_globals)
+        if not isinstance(storage, _Storage) or stream.tell() != len(data):
+            raise self.refusal("a tensor storage stream holding more than one storage")
         return storage
 
     def _rebuild_tensor(self, storage, offset, size, stride, requires_grad, hooks, metadata=None):
-        """torch._utils._rebuild_tensor_v2 for a plain tensor: no hooks, no metadata."""
-        torch = self._torch
+        """torch._utils._rebuild_tensor_v2 for a plain tensor: no hooks, no metadata, a checked view."""
         plain = (
-            isinstance(storage, torch.storage.TypedStorage)
-            and isinstance(offset, int)
-            and all(
-                isinstance(v, tuple) and all(isinstance(i, int) for i in v) for v in (size, stride)
-            )
-            and not hooks
+            isinstance(storage, _Storage)
+            and _is_int(offset)
+            and all(type(v) is tuple and all(_is_int(i) for i in v) for v in (size, stride))
+            and type(requires_grad) is bool
+            and isinstance(hooks, dict) and not hooks
             and not metadata
         )
         if not plain:
-            raise _refusal(self._path, "a tensor with hooks, metadata or malformed layout")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # TypedStorage deprecation
-            if not _fits_storage(storage.size(), offset, size, stride):
-                raise _refusal(self._path, f"a tensor of size {size} outside its storage")
-            return torch._utils._rebuild_tensor(storage, offset, size, stride)
+            raise self.refusal("a tensor with hooks, metadata or malformed layout")
+        problem = _view_problem(storage.numel, offset, size, stride)
+        if problem:
+            raise self.refusal(f"a tensor of size {size} {problem}")
+        return self._torch.as_strided(storage.flat, size, stride, offset)
+
+    def _empty_ordered_dict(self, *args):
+        """collections.OrderedDict() as torch pickles a tensor's (empty) backward hooks."""
+        if args:
+            raise self.refusal("collections.OrderedDict with arguments")
+        return dict()
 
     def _latin1_bytes(self, text, encoding="utf-8"):
         """_codecs.encode as protocol 2 uses it for bytes: (str, 'latin1') -> bytes."""
-        if not isinstance(text, str) or encoding != "latin1":
-            raise _refusal(self._path, f"_codecs.encode with encoding {encoding!r}")
+        if type(text) is not str or encoding != "latin1":
+            raise self.refusal(f"_codecs.encode with encoding {_brief.repr(encoding)}")
         return codecs.encode(text, "latin1")
 
     def _numeric_dtype(self, name, align=False, copy=False):
+        if type(name) is not str or len(name) > 4:
+            raise self.refusal(f"numpy dtype {_brief.repr(name)}")
         dtype = np.dtype(name)
         if dtype.kind not in "biuf":
-            raise _refusal(self._path, f"numpy dtype {dtype}")
+            raise self.refusal(f"numpy dtype {dtype}")
         return dtype
 
-    def _numpy_scalar(self, dtype, data: bytes):
-        if (
-            not isinstance(dtype, np.dtype)
-            or dtype.kind not in "biuf"
-            or not isinstance(data, bytes)
-        ):
-            raise _refusal(self._path, "a non-numeric numpy scalar")
+    def _build_dtype(self, value, state):
+        """BUILD on a numpy dtype (its byte order); refused on anything else, tensors included."""
+        numeric_state = type(state) is tuple and len(state) in (8, 9) and state[2:5] == (None, None, None)
+        if not isinstance(value, np.dtype) or not numeric_state or state[1] not in ("<", ">", "=", "|"):
+            raise self.refusal(f"BUILD (__setstate__) on a {type(value).__name__}")
+        return value.newbyteorder(state[1]) if state[1] in "<>" else value
+
+    def _numpy_scalar(self, dtype, data):
+        if not isinstance(dtype, np.dtype) or type(data) is not bytes or len(data) != dtype.itemsize:
+            raise self.refusal("a non-numeric numpy scalar")
         return np.frombuffer(data, dtype=dtype, count=1)[0]
 
 
-def _fits_storage(storage_size: int, offset: int, size: tuple, stride: tuple) -> bool:
-    """Whether a (size, stride, offset) view reads only inside a storage of ``storage_size``.
-
-    torch would silently grow the storage instead, an allocation the file controls.
-    """
-    if len(size) != len(stride) or offset < 0 or min(size + stride, default=0) < 0:
-        return False
-    if 0 in size:
-        return True
-    return offset + sum((n - 1) * s for n, s in zip(size, stride)) < storage_size
-
-
-NUMERIC_DTYPE_CODES = "?bhilqBHILQefd"  # bool, signed and unsigned ints, floats
-
-
-def _numpy_scalar_function():
-    """The function numpy scalars pickle through (numpy._core in numpy 2, numpy.core before)."""
-    try:
-        from numpy._core.multiarray import scalar
-    except ImportError:
-        from numpy.core.multiarray import scalar
-    return scalar
-
-
-def _torch_load(path: Path, torch) -> Any:
-    """A torch.save file, read with torch's restricted unpickler (plus numeric numpy scalars)."""
-    numpy_scalars = [_numpy_scalar_function(), np.dtype]
-    numpy_scalars += [type(np.dtype(code)) for code in NUMERIC_DTYPE_CODES]
-    try:
-        with torch.serialization.safe_globals(numpy_scalars):
-            return torch.load(path, weights_only=True, map_location="cpu")
-    except pickle.UnpicklingError as error:
-        raise _refusal(path, f"content of a torch.save file ({error})") from None
-
-
 def _read_pickle(path: Path, torch) -> Any:
-    """The unpickled object; refuses any global beyond tensors and plain containers."""
+    """The file's data; refuses any global beyond tensors and plain containers, and oversized content."""
     try:
-        if zipfile.is_zipfile(path):
-            return _torch_load(path, torch)
-        with open(path, "rb") as stream:
-            data = _TensorOnlyUnpickler(stream, path, torch).load()
-        if isinstance(data, int) and data == TORCH_LEGACY_MAGIC:
-            return _torch_load(path, torch)
-        return data
+        return _TensorFileReader(path, torch).read()
     except DataError:
         raise
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
     except Exception as error:  # noqa: BLE001 - malformed streams raise many kinds of error
         raise DataError(
-            f"{path}: not a readable pickle ({type(error).__name__}: {error})"
+            f"{path}: not a readable pickle ({type(error).__name__}: {_brief.repr(str(error))})"
         ) from None
 
 
