@@ -471,7 +471,7 @@ def _scale(entry: dict, where: str, torch) -> float:
     try:
         return float(value if array is None else array.reshape(()))
     except (TypeError, ValueError):
-        raise DataError(f"{where}: field 'scale' must be a number, got {value!r}") from None
+        raise DataError(f"{where}: field 'scale' must be a number, got {_brief.repr(value)}") from None
 
 
 def derive_closest(points: np.ndarray, on_surface: np.ndarray) -> np.ndarray:
@@ -569,14 +569,14 @@ def load_virdo(path: str | os.PathLike, include_test: bool = False) -> Dataset:
             or not isinstance(scenes, dict)
         ):
             raise DataError(
-                f"{path}: train: object key {object_id!r} must be an int mapping to a dict"
+                f"{path}: train: object key {_brief.repr(object_id)} must be an int mapping to a dict"
             )
         for deform_key in scenes:
             if deform_key != NOMINAL_KEY and (
                 isinstance(deform_key, bool) or not isinstance(deform_key, int)
             ):
                 raise DataError(
-                    f"{path}: train, object {object_id}: deformation key {deform_key!r} must be "
+                    f"{path}: train, object {object_id}: deformation key {_brief.repr(deform_key)} must be "
                     f"an int or '{NOMINAL_KEY}'"
                 )
             keys.append((object_id, deform_key))
@@ -600,7 +600,7 @@ def load_virdo(path: str | os.PathLike, include_test: bool = False) -> Dataset:
 
 def _describe(value) -> str:
     if isinstance(value, dict):
-        return f"a dict with keys {list(value)[:5]}"
+        return f"a dict with keys {_brief.repr(list(value)[:5])}"
     return f"a {type(value).__name__}"
 
 
