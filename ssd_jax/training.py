@@ -27,8 +27,10 @@ API (stable; every method builds on it):
                             JSON-able dict); resuming with a different one
                             raises ``RunMismatchError``
           checkpoints/      orbax ``CheckpointManager``: the whole TrainState
-                            plus ``{"train_seconds": ...}`` every
-                            ``checkpoint_every`` steps and at the end
+                            plus ``{"train_seconds": ..., "config": ...}``
+                            every ``checkpoint_every`` steps and at the end
+                            (the newest CHECKPOINTS_KEPT are kept)
+          run.lock          the lock held while training
           log.jsonl         one line per ``log_every`` steps: step, epoch,
                             train_seconds and the mean of every stat
         A non-finite loss (or non-finite parameters at a checkpoint) raises
@@ -40,17 +42,53 @@ API (stable; every method builds on it):
 
     restore_latest(run_dir, state_template) -> (TrainState, train_seconds) | None
     load_saved_config(run_dir) -> dict
+    check_run_dir(run_dir, config, resume)      raises where run_training would refuse
+    with run_dir_lock(run_dir): ...             the lock run_training holds (re-entrant)
+
+Run directories (the rules every method's run follows):
+
+* A run is resumed or reused only when ``config.json`` equals the config asked
+  for (each method puts its data fingerprint in it, so data and split are part
+  of it). Checkpoints without a ``config.json`` are refused: nothing says
+  what they were trained on. ``resume=False`` (the command line's
+  ``--fresh``) discards them.
+* Every checkpoint records the config it was trained with; restoring one
+  whose record differs from ``config.json`` (an edited file) raises
+  ``RunMismatchError`` naming the fields, and a template whose parameter
+  shapes differ from the checkpoint's raises it naming the parameter.
+* Restoring tries the checkpoints newest first: an unreadable one (truncated,
+  deleted or corrupt files) is skipped with a ``CheckpointFallbackWarning``
+  naming it and the step restored instead; when training resumes, the
+  unreadable one is moved to ``unreadable_checkpoints/``, never deleted.
+  With none readable, ``CheckpointError`` lists each one's reason.
+* While a run trains, its directory is locked (``run.lock``, an exclusive
+  ``flock`` released when the process ends, however it ends); a second
+  writer gets ``RunLockedError`` naming the directory, the lock and its
+  holder.
+* Log lines past the restored step (all of them when no checkpoint was
+  written) are dropped before training continues.
+
+Every refusal is a ``RunDirectoryError`` (a ``ValueError``) with a one-line
+message naming the directory or file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import datetime
+import fcntl
 import json
 import math
+import os
 import shutil
+import socket
+import sys
+import threading
 import time
+import warnings
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import flax
 import jax
@@ -60,18 +98,39 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
+from ssd_jax.io import write_text
+
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.jsonl"
 CHECKPOINT_DIR = "checkpoints"
+UNREADABLE_DIR = "unreadable_checkpoints"
+LOCK_FILE = "run.lock"
 CHECKPOINTS_KEPT = 2
+DIFFERENCES_SHOWN = 4  # fields named in a mismatch message; the rest are counted
+
+
+class RunDirectoryError(ValueError):
+    """A run directory that cannot be used as asked; the message names the directory or file."""
+
+
+class RunMismatchError(RunDirectoryError):
+    """A run directory holds a run with another config (or none recorded) than the one asked for."""
+
+
+class RunLockedError(RunDirectoryError):
+    """Another training holds the run directory's lock."""
+
+
+class CheckpointError(RunDirectoryError):
+    """No checkpoint of a run can be read."""
+
+
+class CheckpointFallbackWarning(UserWarning):
+    """The newest checkpoint was unreadable; an older one was restored (both are named)."""
 
 
 class NonFiniteLossError(FloatingPointError):
     """Training produced a NaN/inf loss or parameters; the message names the step and checkpoint."""
-
-
-class RunMismatchError(ValueError):
-    """A run directory holds a run with another config than the one asked for."""
 
 
 @flax.struct.dataclass
@@ -130,44 +189,263 @@ def _config_json(config: Any) -> dict:
     return json.loads(json.dumps(config))
 
 
+_ABSENT = object()  # a key one of two compared configs lacks
+
+
+def config_differences(saved: Any, wanted: Any) -> list[str]:
+    """Each field where two configs (dataclasses or JSON-able dicts, compared in their JSON form,
+    so tuples equal lists) differ, as ``"ssd.od_width: 16 -> 32"``: nested keys dotted,
+    ``(absent)`` for a key only one of them has."""
+    return _json_differences(_config_json(saved), _config_json(wanted), "")
+
+
+def _json_differences(saved: Any, wanted: Any, prefix: str) -> list[str]:
+    """``config_differences`` of two JSON values, below the dotted key ``prefix``."""
+    if isinstance(saved, dict) and isinstance(wanted, dict):
+        return [
+            difference
+            for key in sorted(set(saved) | set(wanted), key=str)
+            for difference in _json_differences(saved.get(key, _ABSENT), wanted.get(key, _ABSENT),
+                                                f"{prefix}{key}.")
+        ]
+    if saved == wanted:
+        return []
+    shown = ["(absent)" if value is _ABSENT else json.dumps(value) for value in (saved, wanted)]
+    return [f"{prefix.rstrip('.') or 'the config'}: {shown[0]} -> {shown[1]}"]
+
+
+def _summarise(differences: list[str]) -> str:
+    """The first few differences in one line, and how many more there are."""
+    shown = "; ".join(differences[:DIFFERENCES_SHOWN])
+    more = len(differences) - DIFFERENCES_SHOWN
+    return shown + (f"; and {more} more" if more > 0 else "")
+
+
 def load_saved_config(run_dir: str | Path) -> dict:
     """The resolved config a run saved in ``run_dir/config.json``."""
     path = Path(run_dir) / CONFIG_FILE
     if not path.exists():
         raise FileNotFoundError(f"{path}: no saved config (is {run_dir} a training run?)")
-    return json.loads(path.read_text())
+    try:
+        saved = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise RunDirectoryError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(saved, dict):
+        raise RunDirectoryError(f"{path}: expected a JSON object, got {type(saved).__name__}")
+    return saved
+
+
+# ---------------------------------------------------------------- the run directory's lock
+
+_held_locks: dict[str, list] = {}  # resolved lock path -> [holding thread id, depth]
+_held_locks_guard = threading.Lock()
+
+
+@contextlib.contextmanager
+def run_dir_lock(run_dir: str | Path) -> Iterator[Path]:
+    """Holds ``run_dir/run.lock`` exclusively while the block runs; yields the lock's path.
+
+    Re-entrant within one thread (a method's ``fit`` and the loop it calls
+    both take it); another thread or process gets ``RunLockedError`` at once.
+    The lock is an ``flock`` on the file, so it ends with its process however
+    that ends; the file stays (it holds the last holder's pid and host).
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock_path = run_dir / LOCK_FILE
+    key, thread = str(lock_path.resolve()), threading.get_ident()
+    with _held_locks_guard:
+        held = _held_locks.get(key)
+        if held is not None and held[0] == thread:
+            held[1] += 1
+    if held is not None and held[0] == thread:
+        try:
+            yield lock_path
+        finally:
+            with _held_locks_guard:
+                held[1] -= 1
+        return
+    stream = lock_path.open("a+")
+    try:
+        fcntl.flock(stream, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        stream.seek(0)
+        holder = stream.read().strip() or "another process"
+        stream.close()
+        raise RunLockedError(
+            f"{run_dir} is in use: another training holds its lock {lock_path} ({holder}); "
+            "wait for it to finish or choose another output directory"
+        ) from None
+    try:
+        stream.seek(0)
+        stream.truncate()
+        stream.write(f"pid {os.getpid()} on {socket.gethostname()}, since {_now()}\n")
+        stream.flush()
+        with _held_locks_guard:
+            _held_locks[key] = [thread, 1]
+        yield lock_path
+    finally:
+        with _held_locks_guard:
+            _held_locks.pop(key, None)
+        fcntl.flock(stream, fcntl.LOCK_UN)
+        stream.close()
+
+
+def _now() -> str:
+    """The current UTC time, ISO 8601, to the second."""
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+# ---------------------------------------------------------------- checkpoints
 
 
 def _manager(run_dir: Path) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(
         max_to_keep=CHECKPOINTS_KEPT, enable_async_checkpointing=False
     )
-    return ocp.CheckpointManager((run_dir / CHECKPOINT_DIR).absolute(), options=options)
+    return ocp.CheckpointManager(
+        (run_dir / CHECKPOINT_DIR).absolute(), options=options,
+        item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()},
+    )
+
+
+def checkpoint_steps(run_dir: str | Path) -> list[int]:
+    """The steps of the checkpoints in ``run_dir/checkpoints``, newest first (none: ``[]``)."""
+    directory = Path(run_dir) / CHECKPOINT_DIR
+    if not directory.is_dir():
+        return []
+    return sorted((int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit()), reverse=True)
+
+
+def _shape_mismatch(manager: ocp.CheckpointManager, step: int, state_template: TrainState) -> str | None:
+    """The first parameter whose stored shape differs from the template's, or that only one of
+    them has, as ``"params['od'][0]['w'] is (16, 16) in the checkpoint, (32, 16) from the
+    config"``; None when they agree. Checked before restoring, whose own error on a shape
+    mismatch is a long traceback; unreadable metadata raises (the checkpoint is unreadable)."""
+    stored = manager.item_metadata(step)["state"].tree["params"]
+
+    def shapes(tree) -> dict[str, tuple]:
+        leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=lambda x: hasattr(x, "shape"))[0]
+        return {jax.tree_util.keystr(path): tuple(leaf.shape) for path, leaf in leaves}
+
+    have, want = shapes(stored), shapes(state_template.params)
+    for name in sorted(set(have) | set(want)):
+        if have.get(name) != want.get(name):
+            stored_text = have.get(name, "absent")
+            wanted_text = want.get(name, "absent")
+            return f"params{name} is {stored_text} in the checkpoint, {wanted_text} from the config"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Restored:
+    """A restored checkpoint and the newer ones that could not be read."""
+
+    state: TrainState
+    train_seconds: float
+    unreadable: tuple[int, ...]  # steps of newer checkpoints skipped as unreadable
+
+
+def _restore_step(manager: ocp.CheckpointManager, step: int, run_dir: Path,
+                  state_template: TrainState) -> tuple[TrainState, float]:
+    """One checkpoint; raises RunMismatchError where it belongs to another config, and the
+    reading error (any exception) where a file of it is unreadable."""
+    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+    recorded = meta.get("config")
+    if recorded is not None and (run_dir / CONFIG_FILE).exists():
+        differences = config_differences(recorded, load_saved_config(run_dir))
+        if differences:
+            raise RunMismatchError(
+                f"{run_dir / CONFIG_FILE} is not the config checkpoint step {step} was trained with "
+                f"(checkpoint -> file: {_summarise(differences)}); restore the file or train fresh"
+            )
+    mismatch = _shape_mismatch(manager, step, state_template)
+    if mismatch is not None:
+        raise RunMismatchError(
+            f"{run_dir / CONFIG_FILE} does not match checkpoint step {step} in {manager.directory}: "
+            f"{mismatch}; restore the config the run was trained with or train fresh"
+        )
+    restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(state_template)))
+    return restored.state, float(meta["train_seconds"])
+
+
+def _restore_newest_readable(run_dir: Path, state_template: TrainState) -> Restored | None:
+    """The newest checkpoint that reads, with the steps of newer unreadable ones; None when the
+    run has no checkpoint. A fallback warns with CheckpointFallbackWarning; CheckpointError when
+    none reads."""
+    steps = checkpoint_steps(run_dir)
+    if not steps:
+        return None
+    _drop_abandoned_read_errors()
+    reasons: list[str] = []
+    with _manager(run_dir) as manager:
+        for step in steps:
+            try:
+                state, train_seconds = _restore_step(manager, step, run_dir, state_template)
+            except RunMismatchError:
+                raise
+            except Exception as error:  # any failure to read makes this checkpoint unusable
+                reasons.append(f"step {step}: {type(error).__name__}: {_first_line(error)}")
+                continue
+            if reasons:
+                warnings.warn(
+                    f"{run_dir / CHECKPOINT_DIR}: checkpoint {'; '.join(reasons)}; restored the newest "
+                    f"intact checkpoint, step {step}", CheckpointFallbackWarning, stacklevel=3,
+                )
+            return Restored(state, train_seconds, tuple(steps[: len(reasons)]))
+    raise CheckpointError(
+        f"{run_dir / CHECKPOINT_DIR}: no checkpoint can be read ({'; '.join(reasons)}); "
+        "train fresh to start over"
+    )
+
+
+def _drop_abandoned_read_errors() -> None:
+    """Stops the reads orbax abandons when one array of a checkpoint fails from printing a
+    traceback each: they finish later on orbax's closed event loop, and their ``RuntimeError:
+    Event loop is closed`` reaches ``sys.unraisablehook`` (object None). Installs, once, a hook
+    that drops exactly those and passes every other report on."""
+    if getattr(sys.unraisablehook, "drops_abandoned_reads", False):
+        return
+    previous = sys.unraisablehook
+
+    def hook(report) -> None:
+        abandoned = (report.object is None and isinstance(report.exc_value, RuntimeError)
+                     and str(report.exc_value) == "Event loop is closed")
+        if not abandoned:
+            previous(report)
+
+    hook.drops_abandoned_reads = True
+    sys.unraisablehook = hook
+
+
+def _first_line(error: BaseException, limit: int = 160) -> str:
+    """The first line of an error's message, at most ``limit`` characters."""
+    text = str(error).strip().splitlines()[0] if str(error).strip() else "no message"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def restore_latest(run_dir: str | Path, state_template: TrainState) -> tuple[TrainState, float] | None:
-    """The latest checkpointed state of a run and its train seconds, or None when it has none.
+    """The newest readable checkpointed state of a run and its train seconds, or None when it has
+    none (the rules: the module docstring, "Run directories").
 
     ``state_template`` gives the tree structure, shapes and dtypes (a freshly
     created state of the same config).
     """
-    run_dir = Path(run_dir)
-    if not (run_dir / CHECKPOINT_DIR).exists():
-        return None
-    with _manager(run_dir) as manager:
-        latest = manager.latest_step()
-        if latest is None:
-            return None
-        restored = manager.restore(
-            latest,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(state_template), meta=ocp.args.JsonRestore()
-            ),
-        )
-    return restored.state, float(restored.meta["train_seconds"])
+    restored = _restore_newest_readable(Path(run_dir), state_template)
+    return None if restored is None else (restored.state, restored.train_seconds)
 
 
-def _save(manager: ocp.CheckpointManager, state: TrainState, train_seconds: float) -> None:
+def _set_aside_unreadable(run_dir: Path, steps: tuple[int, ...]) -> None:
+    """Moves unreadable checkpoints to ``run_dir/unreadable_checkpoints/<step>-<time>`` so that
+    training can write those steps again."""
+    for step in steps:
+        target = run_dir / UNREADABLE_DIR / f"{step}-{_now().replace(':', '')}"
+        target.parent.mkdir(exist_ok=True)
+        shutil.move(str(run_dir / CHECKPOINT_DIR / str(step)), str(target))
+        print(f"{run_dir}: unreadable checkpoint step {step} moved to {target}", flush=True)
+
+
+def _save(manager: ocp.CheckpointManager, state: TrainState, train_seconds: float, config_json: dict) -> None:
     step = int(state.step)
     if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree_util.tree_leaves(state.params)):
         raise NonFiniteLossError(
@@ -178,7 +456,7 @@ def _save(manager: ocp.CheckpointManager, state: TrainState, train_seconds: floa
         step,
         args=ocp.args.Composite(
             state=ocp.args.StandardSave(state),
-            meta=ocp.args.JsonSave({"train_seconds": train_seconds}),
+            meta=ocp.args.JsonSave({"train_seconds": train_seconds, "config": config_json}),
         ),
         force=True,
     )
@@ -186,7 +464,8 @@ def _save(manager: ocp.CheckpointManager, state: TrainState, train_seconds: floa
 
 
 def _trim_log(log_path: Path, last_step: int) -> None:
-    """Drops log lines past ``last_step`` (written by a session killed after its last checkpoint)."""
+    """Drops log lines past ``last_step`` (written by a session killed after its last checkpoint,
+    or before its first one)."""
     if not log_path.exists():
         return
     kept = [
@@ -196,23 +475,35 @@ def _trim_log(log_path: Path, last_step: int) -> None:
     log_path.write_text("".join(line + "\n" for line in kept))
 
 
+def check_run_dir(run_dir: str | Path, config: Any, resume: bool = True) -> None:
+    """Refuses (``RunMismatchError``) to resume in ``run_dir`` a run whose checkpoints belong to
+    another config, or to none recorded; writes nothing. A method that writes files of its own
+    into the run directory before ``run_training`` calls this first (under ``run_dir_lock``)."""
+    run_dir = Path(run_dir)
+    if not resume or not checkpoint_steps(run_dir):
+        return
+    if not (run_dir / CONFIG_FILE).exists():
+        raise RunMismatchError(
+            f"{run_dir} has checkpoints but no {CONFIG_FILE}, so nothing says which config, data "
+            "and split they were trained with; train fresh (--fresh) to discard them, or choose "
+            "another directory"
+        )
+    differences = config_differences(load_saved_config(run_dir), _config_json(config))
+    if differences:
+        raise RunMismatchError(
+            f"{run_dir} holds a run with another config (saved -> asked: {_summarise(differences)}); "
+            "train fresh (--fresh) or choose another directory"
+        )
+
+
 def _prepare_run_dir(run_dir: Path, config_json: dict, resume: bool) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config_path = run_dir / CONFIG_FILE
+    """``check_run_dir``, then discards the checkpoints and log when not resuming and writes
+    ``config.json``."""
+    check_run_dir(run_dir, config_json, resume)
     if not resume:
         shutil.rmtree(run_dir / CHECKPOINT_DIR, ignore_errors=True)
         (run_dir / LOG_FILE).unlink(missing_ok=True)
-    elif config_path.exists() and (run_dir / CHECKPOINT_DIR).exists():
-        saved = json.loads(config_path.read_text())
-        if saved != config_json:
-            changed = sorted(
-                key for key in set(saved) | set(config_json) if saved.get(key) != config_json.get(key)
-            )
-            raise RunMismatchError(
-                f"{run_dir} holds a run with another config (differs in: {', '.join(changed)}); "
-                "train fresh or use another directory"
-            )
-    config_path.write_text(json.dumps(config_json, indent=2, sort_keys=True) + "\n")
+    write_text(json.dumps(config_json, indent=2, sort_keys=True) + "\n", run_dir / CONFIG_FILE)
 
 
 def run_training(
@@ -237,14 +528,24 @@ def run_training(
             "need num_steps >= 0 and positive intervals"
         )
     run_dir = Path(run_dir)
-    _prepare_run_dir(run_dir, _config_json(config), resume)
+    with run_dir_lock(run_dir):
+        return _train_locked(state, step_fn, batches_fn, num_steps, run_dir, _config_json(config),
+                             steps_per_epoch, checkpoint_every, log_every, resume, progress, description)
+
+
+def _train_locked(state, step_fn, batches_fn, num_steps: int, run_dir: Path, config_json: dict,
+                  steps_per_epoch: int | None, checkpoint_every: int, log_every: int, resume: bool,
+                  progress: bool, description: str) -> TrainingResult:
+    """``run_training``'s body, run while the directory's lock is held."""
+    _prepare_run_dir(run_dir, config_json, resume)
     log_path = run_dir / LOG_FILE
     train_seconds = 0.0
     if resume:
-        restored = restore_latest(run_dir, state)
+        restored = _restore_newest_readable(run_dir, state)
         if restored is not None:
-            state, train_seconds = restored
-            _trim_log(log_path, int(state.step))
+            state, train_seconds = restored.state, restored.train_seconds
+            _set_aside_unreadable(run_dir, restored.unreadable)
+        _trim_log(log_path, int(state.step))
 
     def epochs_of(step: int) -> float:
         return step / steps_per_epoch if steps_per_epoch else math.nan
@@ -290,7 +591,7 @@ def run_training(
                     flush()
                 if done % checkpoint_every == 0 or done == num_steps:
                     train_seconds = seconds_before + time.perf_counter() - session_start
-                    _save(manager, state, train_seconds)
+                    _save(manager, state, train_seconds, config_json)
     finally:
         bar.close()
     final_step = int(state.step)

@@ -5,7 +5,9 @@ standardisation, and keeps ``surface_points`` points of every training
 scene's ground-truth surface (drawn with the config's seed) with the normal
 of each point's nearest on-surface query point. It has no parameters and
 takes no optimisation; it is rebuilt on every call (about a second). The run
-directory holds ``config.json`` and ``library.npz``.
+directory holds ``config.json`` and ``library.npz``; it is locked while they
+are written, and a directory holding another method's run (checkpoints, or a
+``config.json`` without a ``nearest`` section) is refused, never overwritten.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ssd_jax import training
 from ssd_jax.data import DataError, Dataset, Scene
 from ssd_jax.io import write_atomically, write_json
 from ssd_jax.methods import TrainedModel
@@ -99,15 +102,29 @@ def trained_model(library: Library, config: NearestConfig, seconds: float, out_d
                         epochs=0, out_dir=str(out_dir), extras=library)
 
 
+def check_not_another_run(out_dir: Path) -> None:
+    """Refuses a directory that holds another method's run: checkpoints, or a ``config.json``
+    that is not the lookup's."""
+    config_path = out_dir / CONFIG_FILE
+    if training.checkpoint_steps(out_dir):
+        raise training.RunMismatchError(f"{out_dir} holds a trained run (checkpoints); choose another directory")
+    if config_path.exists() and "nearest" not in training.load_saved_config(out_dir):
+        raise training.RunMismatchError(
+            f"{config_path}: another method's run (no 'nearest' section); choose another directory"
+        )
+
+
 def fit_library(train: Dataset, out_dir: str | Path, config: NearestConfig) -> TrainedModel:
     """Builds and writes the library of ``train`` into ``out_dir``."""
     out_dir = Path(out_dir)
-    started = time.perf_counter()
-    library = build_library(train, config)
-    seconds = time.perf_counter() - started
-    save_library(library, out_dir / LIBRARY_FILE)
-    write_json({"nearest": dataclasses.asdict(config), "num_scenes": len(train), "build_seconds": seconds},
-               out_dir / CONFIG_FILE)
+    with training.run_dir_lock(out_dir):
+        check_not_another_run(out_dir)
+        started = time.perf_counter()
+        library = build_library(train, config)
+        seconds = time.perf_counter() - started
+        save_library(library, out_dir / LIBRARY_FILE)
+        write_json({"nearest": dataclasses.asdict(config), "num_scenes": len(train), "build_seconds": seconds},
+                   out_dir / CONFIG_FILE)
     return trained_model(library, config, seconds, out_dir)
 
 

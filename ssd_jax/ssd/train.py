@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import io
 import math
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import optax
 from ssd_jax import training
 from ssd_jax.data import DataError, Dataset
 from ssd_jax.data.packing import pad_contacts, pad_rows
+from ssd_jax.io import write_atomically
 from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import loss as ssd_loss
 from ssd_jax.ssd import model
@@ -217,9 +219,22 @@ def train_ssd(
     fresh: bool = False,
     progress: bool = True,
 ) -> Run:
-    """Trains SSD on every scene of ``dataset`` into ``run_dir`` (resuming a run found there)."""
+    """Trains SSD on every scene of ``dataset`` into ``run_dir`` (resuming a run found there).
+
+    The run directory is locked while it trains, and a run found there is
+    resumed only with the same config and data (``ssd_jax.training``, "Run
+    directories"); nothing is written into it before that is checked.
+    """
     check_training_set(dataset)
     run_dir = Path(run_dir)
+    with training.run_dir_lock(run_dir):
+        return _train_locked(dataset, run_dir, config, fresh, progress)
+
+
+def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: bool, progress: bool) -> Run:
+    """``train_ssd``'s body, run while the directory's lock is held."""
+    record = _run_record(config, dataset)
+    training.check_run_dir(run_dir, record, resume=not fresh)
     num_objects = dataset.num_objects
     patches = trivial_contacts(dataset, config)
     pool = epoch_pool(dataset, config)
@@ -237,9 +252,7 @@ def train_ssd(
         index = batch_indices(step, pool, config)
         return {"scenes": data, "template": template_vertices, "index": index}
 
-    record = _run_record(config, dataset)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    np.savez(run_dir / TRIVIAL_CONTACTS_FILE, **{str(k): v for k, v in patches.items()})
+    save_trivial_contacts(patches, run_dir)
     result = training.run_training(
         state, step_fn, batches, num_steps, run_dir, record,
         steps_per_epoch=steps_per_epoch, checkpoint_every=config.checkpoint_every,
@@ -252,6 +265,13 @@ def train_ssd(
     )
 
 
+def save_trivial_contacts(patches: dict[int, np.ndarray], run_dir: Path) -> None:
+    """Writes the nominal contact patches (object id -> (K, 3)) into the run, atomically."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **{str(k): v for k, v in patches.items()})
+    write_atomically(run_dir / TRIVIAL_CONTACTS_FILE, lambda stream: stream.write(buffer.getvalue()))
+
+
 def load_trivial_contacts(run_dir: str | Path) -> dict[int, np.ndarray]:
     """The run's nominal contact patch of every object: object id -> (K, 3)."""
     patches_path = Path(run_dir) / TRIVIAL_CONTACTS_FILE
@@ -261,15 +281,30 @@ def load_trivial_contacts(run_dir: str | Path) -> dict[int, np.ndarray]:
         return {int(k): stored[k] for k in stored.files}
 
 
+def _read_record(run_dir: Path) -> tuple[SSDConfig, int, tuple[int, ...], int]:
+    """(config, object count, trained object ids, scenes per epoch) from the run's
+    ``config.json``; an error naming the file and field where it is not an SSD run's record."""
+    path = run_dir / training.CONFIG_FILE
+    record = training.load_saved_config(run_dir)
+    if not isinstance(record.get("ssd"), dict):
+        raise training.RunDirectoryError(f"{path}: not an SSD run (no 'ssd' section)")
+    try:
+        config = from_dict(record["ssd"])
+        num_objects = int(record["num_objects"])
+        object_ids = tuple(int(i) for i in record.get("object_ids", range(num_objects)))
+        epoch_scenes = int(record.get("epoch_scenes", record["num_scenes"]))
+    except KeyError as missing:
+        raise training.RunDirectoryError(f"{path}: field {missing} is missing") from None
+    except (TypeError, ValueError) as error:
+        raise training.RunDirectoryError(f"{path}: {error}") from None
+    return config, num_objects, object_ids, epoch_scenes
+
+
 def load_run(run_dir: str | Path) -> Run:
     """The latest checkpoint of an SSD run, with its config and nominal contact patches."""
     run_dir = Path(run_dir)
-    record = training.load_saved_config(run_dir)
-    if "ssd" not in record:
-        raise ValueError(f"{run_dir}: not an SSD run (its config.json has no 'ssd' section)")
-    config = from_dict(record["ssd"])
-    num_objects = int(record["num_objects"])
-    steps_per_epoch, num_steps = schedule(int(record.get("epoch_scenes", record["num_scenes"])), config)
+    config, num_objects, object_ids, epoch_scenes = _read_record(run_dir)
+    steps_per_epoch, num_steps = schedule(epoch_scenes, config)
     restored = training.restore_latest(run_dir, fresh_state(config, num_objects, num_steps))
     if restored is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint yet")
@@ -278,7 +313,7 @@ def load_run(run_dir: str | Path) -> Run:
     epochs = int(state.step) / steps_per_epoch
     return Run(
         params=state.params, config=config, num_objects=num_objects,
-        object_ids=tuple(record.get("object_ids", range(num_objects))), trivial_contacts=patches,
+        object_ids=object_ids, trivial_contacts=patches,
         train_seconds=train_seconds, steps=int(state.step), epochs=epochs, run_dir=run_dir,
     )
 

@@ -34,7 +34,7 @@ import functools
 import hashlib
 import json
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -57,6 +57,8 @@ PRETRAIN_DIR = "pretrain"
 MAIN_DIR = "main"
 RUN_FILE = "virdo_run.json"
 EARLY_STOP_FILE = "early_stop.json"
+SUMMARY_FIELDS = ("config", "num_objects", "object_ids", "params", "pretrain_identity", "main_identity",
+                  "pretrain_epochs", "main_epochs", "pretrain_seconds", "main_seconds")  # RUN_FILE's
 VALIDATION_POINTS = 5600  # VIRDO's validation_3d compares 5,600 mesh vertices with 5,600 GT points
 
 
@@ -89,22 +91,22 @@ def _with_identity(record: dict) -> dict:
     return {**record, "identity": hashlib.sha256(text.encode()).hexdigest()[:16]}
 
 
-def pretrain_record(config: VirdoConfig, nominal_scenes: Sequence[Scene], num_objects: int) -> dict:
-    """Stage 1's identity record: its config's fields, the seed, the object count, the scenes."""
+def pretrain_record(config: VirdoConfig, scenes: str, num_objects: int) -> dict:
+    """Stage 1's identity record: its config's fields, the seed, the object count and the
+    ``scenes_fingerprint`` of the nominal scenes."""
     return _with_identity({
         **dataclasses.asdict(config.pretrain), "stage": PRETRAIN_DIR, "seed": config.seed,
-        "num_objects": num_objects, "scenes": scenes_fingerprint(nominal_scenes),
+        "num_objects": num_objects, "scenes": scenes,
     })
 
 
-def main_record(config: VirdoConfig, pretrain_identity: str,
-                deformed_scenes: Sequence[Scene]) -> dict:
+def main_record(config: VirdoConfig, pretrain_identity: str, scenes: str) -> dict:
     """Stage 2's identity record: its config's fields, the pretraining identity, the seed and
-    the scenes (the nominal ones are in the pretraining identity)."""
+    the ``scenes_fingerprint`` of the deformed scenes (the nominal ones are in the pretraining
+    identity)."""
     return _with_identity({
         **dataclasses.asdict(config.main), "stage": MAIN_DIR,
-        "seed": config.seed, "pretrain_identity": pretrain_identity,
-        "scenes": scenes_fingerprint(deformed_scenes),
+        "seed": config.seed, "pretrain_identity": pretrain_identity, "scenes": scenes,
     })
 
 
@@ -167,7 +169,7 @@ def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run
     per_epoch = packed.num_scenes
     step_fn, optimizer = pretrain_step(config)
     state = training.create_state({k: params[k] for k in PRETRAIN_PARTS}, optimizer, config.seed)
-    record = pretrain_record(config, nominal_scenes, num_objects)
+    record = pretrain_record(config, scenes_fingerprint(nominal_scenes), num_objects)
     stop_path = run_dir / EARLY_STOP_FILE
     if fresh:
         stop_path.unlink(missing_ok=True)
@@ -211,7 +213,7 @@ def _main_train(config: VirdoConfig, params, pretrain_identity: str, nominal_sce
     frozen = {k: params[k] for k in PRETRAIN_PARTS}
     step_fn, optimizer = main_step(config)
     state = training.create_state({k: params[k] for k in MAIN_PARTS}, optimizer, config.seed + 1)
-    record = main_record(config, pretrain_identity, deformed_scenes)
+    record = main_record(config, pretrain_identity, scenes_fingerprint(deformed_scenes))
     result = training.run_training(
         state, step_fn,
         lambda step: {"data": packed, "nominal": nominal, "frozen": frozen,
@@ -229,9 +231,17 @@ def fit(train: Dataset, out_dir: str | Path, config: VirdoConfig, fresh: bool = 
 
     With no deformed scene, or ``config.main.epochs == 0``, stage 2 is skipped
     and the force and deformation networks keep their initial values.
+    ``out_dir`` is locked while it trains (``ssd_jax.training.run_dir_lock``).
     """
     check_training_set(train)
     out_dir = Path(out_dir)
+    with training.run_dir_lock(out_dir):
+        return _fit_locked(train, out_dir, config, fresh, progress)
+
+
+def _fit_locked(train: Dataset, out_dir: Path, config: VirdoConfig, fresh: bool,
+                progress: bool) -> TrainedModel:
+    """``fit``'s body, run while the directory's lock is held."""
     num_objects = train.num_objects
     counts = model.parameter_counts(config, num_objects)
     if progress:
@@ -271,13 +281,25 @@ def fit(train: Dataset, out_dir: str | Path, config: VirdoConfig, fresh: bool = 
     return trained_model(params, config, summary, out_dir)
 
 
-def _restore_stage(run_dir: Path, identity: str, params, optimizer, seed: int) -> dict:
-    """The final parameters of a stage's run whose record has ``identity``."""
+def _restore_stage(run_dir: Path, identity: str, expected: Callable[[str], dict], params, optimizer,
+                   seed: int) -> dict:
+    """The final parameters of a stage's run: its record must have ``identity`` (the one
+    RUN_FILE names) and be ``expected(its scenes fingerprint)``, the record that RUN_FILE's config
+    gives, so that an edited RUN_FILE is refused naming the fields."""
     record = training.load_saved_config(run_dir)
+    summary_path = run_dir.parent / RUN_FILE
     if record.get("identity") != identity:
-        raise ValueError(
+        raise training.RunMismatchError(
             f"{run_dir}: holds stage run {record.get('identity')}, not the {identity} that "
-            f"{RUN_FILE} names (was it retrained with other settings?)"
+            f"{summary_path} names (was it retrained with other settings?)"
+        )
+    without_identity = lambda fields: {k: v for k, v in fields.items() if k != "identity"}  # noqa: E731
+    differences = training.config_differences(without_identity(record),
+                                              without_identity(expected(record.get("scenes", ""))))
+    if differences:
+        raise training.RunMismatchError(
+            f"{summary_path}: its config is not the one {run_dir} was trained with (stage record -> "
+            f"{RUN_FILE}: {'; '.join(differences[:4])}); restore the file or train again"
         )
     template = training.create_state(params, optimizer, seed)
     restored = training.restore_latest(run_dir, template)
@@ -289,22 +311,39 @@ def _restore_stage(run_dir: Path, identity: str, params, optimizer, seed: int) -
 def load(run_dir: str | Path) -> TrainedModel:
     """A finished VIRDO run read back from ``run_dir`` (no dataset needed)."""
     run_dir = Path(run_dir)
-    path = run_dir / RUN_FILE
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: missing (not a finished VIRDO run)")
-    summary = json.loads(path.read_text())
-    config = from_dict(summary["config"])
-    params = model.fresh_params(config, int(summary["num_objects"]))
+    summary, config = _read_summary(run_dir)
+    num_objects = int(summary["num_objects"])
+    params = model.fresh_params(config, num_objects)
     params.update(_restore_stage(
         run_dir / PRETRAIN_DIR, summary["pretrain_identity"],
+        lambda scenes: pretrain_record(config, scenes, num_objects),
         {k: params[k] for k in PRETRAIN_PARTS}, pretrain_step(config)[1], config.seed,
     ))
     if summary["main_identity"] is not None:
         params.update(_restore_stage(
             run_dir / MAIN_DIR, summary["main_identity"],
+            lambda scenes: main_record(config, summary["pretrain_identity"], scenes),
             {k: params[k] for k in MAIN_PARTS}, main_step(config)[1], config.seed + 1,
         ))
     return trained_model(params, config, summary, run_dir)
+
+
+def _read_summary(run_dir: Path) -> tuple[dict, VirdoConfig]:
+    """RUN_FILE's document and its config; an error naming the file where it is not one."""
+    path = run_dir / RUN_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: missing (not a finished VIRDO run)")
+    try:
+        summary = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise training.RunDirectoryError(f"{path}: not valid JSON ({error})") from None
+    missing = [key for key in SUMMARY_FIELDS if not isinstance(summary, dict) or key not in summary]
+    if missing:
+        raise training.RunDirectoryError(f"{path}: missing field(s) {', '.join(missing)}")
+    try:
+        return summary, from_dict(summary["config"])
+    except (TypeError, ValueError, AttributeError) as error:
+        raise training.RunDirectoryError(f"{path}: field 'config': {error}") from None
 
 
 def trained_model(params: model.Params, config: VirdoConfig, summary: dict,
