@@ -27,6 +27,7 @@ import numpy as np
 
 from ssd_jax import methods, scoring
 from ssd_jax.io import export_mesh, write_json
+from ssd_jax.viewer import command_view
 
 CLI_FILE = "cli.json"
 
@@ -186,6 +187,15 @@ def main(argv: list[str] | None = None) -> None:
     evaluate.add_argument("--points", type=_positive, default=scoring.EVAL_SURFACE_POINTS,
                           help="points sampled per mesh")
     evaluate.set_defaults(handler=command_evaluate)
+
+    view = commands.add_parser("view", help="serve the interactive viewer of an SSD run (viser, in the browser)")
+    view.add_argument("--run", required=True, help="SSD run directory")
+    view.add_argument("--data", help="dataset .npz or VIRDO pickle (default: the run's, else simulated 'paper')")
+    view.add_argument("--compare", action="append", default=[], metavar="RUN",
+                      help="a run of another method (virdo, nearest) shown beside SSD's mesh; repeatable")
+    view.add_argument("--host", default="0.0.0.0", help="interface to listen on")
+    view.add_argument("--port", type=int, default=8080, help="port of the page (0: any free port)")
+    view.set_defaults(handler=command_view)
 
     args = parser.parse_args(argv)
     args.handler(args)

@@ -1,0 +1,414 @@
+"""The viewer's browser GUI (viser): SSD's mesh of an object under a contact and a force, re-rendered on every change.
+
+Panel: the object; a scene of the dataset (it sets the contact patch, the
+force and the reference ground truth); fx, fy, fz sliders within the
+training range (shown beside them); the ground-truth toggle; the time per
+update; the Chamfer x 1e3 against the reference scene; one line and a
+progress bar per comparison run; a PLY path and Save. Scene: SSD's mesh
+(click it to press there: the patch is drawn in red, the force as an arrow
+ending on it), the reference scene's surface points (green), and each
+comparison run's shape below SSD's, labelled.
+
+A change re-renders SSD's mesh at once (``SSDRenderer``: one compiled call)
+and pushes its vertices to every open page; the Chamfer and the comparison
+shapes (VIRDO's marching cubes take seconds) are computed by a background
+thread that always takes the latest state.
+
+    viewer = Viewer(session, viser.ViserServer(port=8080))
+    viewer.force_sliders[1].value = 2.0     # fires on_update: re-renders
+    viewer.wait_idle()                      # the Chamfer and comparisons are done
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import trimesh
+import viser
+
+from ssd_jax import scoring
+from ssd_jax.data import Scene
+from ssd_jax.io import export_mesh
+from ssd_jax.methods import ReconstructionFailure, SurfacePoints
+from ssd_jax.ssd.reconstruct import nominal_contact, to_mesh
+from ssd_jax.viewer.session import Comparison, Session, SSDRenderer, first_hit, patch_at
+
+TIMING_WINDOW = 20  # updates in the median shown
+CLICK_SAMPLES = 20_000  # surface samples of the mesh a click's patch is taken from
+COMPARISON_SPACING = 1.0  # normalised units between the shapes, along -y
+LABEL_OFFSET = (0.0, 0.35, -1.15)  # a shape's label, from its origin: above the end at -z
+BACKGROUND_QUIET_SECONDS = 0.15  # pause in the changes before the Chamfer and comparisons start
+ARROW_LENGTH = 0.4  # normalised length of the arrow of the largest training force
+SSD_COLOUR, PATCH_COLOUR, TRUTH_COLOUR, COMPARE_COLOUR = (90, 160, 230), (230, 40, 40), (40, 170, 80), (230, 160, 60)
+DEFAULT_PLY = "ssd_view.ply"
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewState:
+    """What is shown: an object pressed at a contact patch by a force, and the scene it is compared with."""
+
+    object_id: int
+    contact: np.ndarray  # (C, 3) float32
+    force: np.ndarray  # (3,) float32, newtons
+    reference: Scene | None  # the dataset scene drawn as ground truth and scored against
+    nominal_patch: bool  # the contact is the run's nominal patch (comparisons get contact=None)
+
+
+def scene_option(scene: Scene, test_keys: frozenset) -> str:
+    """The scene dropdown's entry: 'nominal' or 'deformation 3 (test), |F| 4.21 N'."""
+    if scene.is_nominal:
+        return "nominal"
+    role = " (test)" if scene.key in test_keys else " (train)" if test_keys else ""
+    return f"deformation {scene.deform_id}{role}, |F| {np.linalg.norm(scene.force):.2f} N"
+
+
+def format_force(force: np.ndarray) -> str:
+    """'(0.10, -2.00, 0.30) N, |F| 2.03 N'."""
+    return f"({', '.join(f'{v:.2f}' for v in force)}) N, |F| {np.linalg.norm(force):.2f} N"
+
+
+def reference_note(state: ViewState) -> str:
+    """How the shown (contact, force) relate to the reference scene's."""
+    scene = state.reference
+    if scene is None:
+        return "no reference scene"
+    same_force = np.allclose(state.force, scene.force, atol=1e-6)
+    same_contact = state.nominal_patch if scene.is_nominal else (
+        state.contact.shape == scene.contact.shape and np.allclose(state.contact, scene.contact))
+    if same_force and same_contact:
+        return f"{scene.label}: its own contact and force"
+    changed = [name for name, same in (("contact", same_contact), ("force", same_force)) if not same]
+    return f"{scene.label}, with another {' and '.join(changed)}"
+
+
+class _LatestWorker:
+    """Runs ``work(item)`` on a daemon thread for the latest submitted item, once submissions pause.
+
+    An item starts only after ``quiet_seconds`` without a newer one, so a
+    slider drag does not compete with its own renders for the CPU.
+    """
+
+    def __init__(self, work: Callable[[object], None], quiet_seconds: float):
+        self._work = work
+        self._quiet_seconds = quiet_seconds
+        self._condition = threading.Condition()
+        self._pending: object | None = None
+        self._submitted = 0  # submissions so far
+        self._busy = False
+        threading.Thread(target=self._loop, daemon=True, name="viewer-background").start()
+
+    def submit(self, item: object) -> None:
+        with self._condition:
+            self._pending = item
+            self._submitted += 1
+            self._condition.notify_all()
+
+    def has_pending(self) -> bool:
+        """Whether a newer item waits (the running work may stop early)."""
+        with self._condition:
+            return self._pending is not None
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Blocks until nothing is pending or running; False on timeout."""
+        with self._condition:
+            return self._condition.wait_for(lambda: self._pending is None and not self._busy, timeout)
+
+    def _next_item(self) -> object:
+        with self._condition:
+            self._condition.wait_for(lambda: self._pending is not None)
+            seen = None
+            while seen != self._submitted:  # wait out a burst of submissions
+                seen = self._submitted
+                self._condition.wait(self._quiet_seconds)
+            item, self._pending, self._busy = self._pending, None, True
+            return item
+
+    def _loop(self) -> None:
+        while True:
+            item = self._next_item()
+            try:
+                self._work(item)
+            finally:
+                with self._condition:
+                    self._busy = False
+                    self._condition.notify_all()
+
+
+class Viewer:
+    """The GUI and scene of one session on a viser server; every handler takes ``_lock``."""
+
+    def __init__(self, session: Session, server: viser.ViserServer):
+        self.session = session
+        self.server = server
+        self.renderer = SSDRenderer(session.model)
+        self._lock = threading.RLock()
+        self._syncing = False  # True while the viewer sets its own handles (their callbacks then do nothing)
+        self.update_seconds: collections.deque = collections.deque(maxlen=TIMING_WINDOW)
+        self.updates = 0
+        self.chamfer: dict[str, float | None] = {}  # "ssd" and each comparison's method -> Chamfer x 1e3
+        self.vertices: np.ndarray | None = None  # (V, 3) SSD's shown vertices
+        first = session.objects[0]
+        self.state = self._scene_state(first, session.scenes_of(first)[0])
+        self._build_scene()
+        self._build_gui()
+        self._background = _LatestWorker(self._background_work, BACKGROUND_QUIET_SECONDS)
+        self._refresh()
+
+    # --- construction -------------------------------------------------------------------------------
+
+    def _build_scene(self) -> None:
+        scene = self.server.scene
+        scene.set_up_direction("+y")
+        below = COMPARISON_SPACING * len(self.session.comparisons)
+        look_at = np.array([0.0, -below / 2, 0.0])
+        self.server.initial_camera.look_at = look_at
+        self.server.initial_camera.position = look_at + np.array([1.7, 0.6, 0.9]) * (1 + 0.6 * below)
+        template = self.renderer.template
+        self.mesh = scene.add_mesh_simple("/ssd", template.vertices, template.faces, color=SSD_COLOUR,
+                                          side="double")
+        self.mesh.on_click(self._on_mesh_click)
+        scene.add_label("/ssd_label", "SSD", position=LABEL_OFFSET)
+        self.patch = scene.add_point_cloud("/contact_patch", self.state.contact, PATCH_COLOUR,
+                                           point_size=0.02, precision="float32")
+        self.arrow = scene.add_arrows("/force", self._arrow_points(self.state), PATCH_COLOUR,
+                                      shaft_radius=0.01, head_radius=0.03, head_length=0.06)
+        self.truth = scene.add_point_cloud("/ground_truth", np.zeros((1, 3), np.float32), TRUTH_COLOUR,
+                                           point_size=0.012, precision="float32")
+        self.compare_nodes: dict[int, viser.SceneNodeHandle] = {}
+        for index, comparison in enumerate(self.session.comparisons):
+            scene.add_label(f"/compare_label_{index}", comparison.method,
+                            position=np.add(LABEL_OFFSET, (0.0, -COMPARISON_SPACING * (index + 1), 0.0)))
+
+    def _build_gui(self) -> None:
+        gui, session = self.server.gui, self.session
+        self.server.gui.configure_theme(control_width="large", show_share_button=False)
+        gui.main_panel.dock_right()
+        gui.add_markdown(f"**SSD** `{session.run_dir}` on `{session.data_path.name}`")
+        self.object_options = {f"{i}: {session.object_names[i]}": i for i in session.objects}
+        self.object_dropdown = gui.add_dropdown("Object", tuple(self.object_options))
+        self.object_dropdown.on_update(self._on_object)
+        self.scene_dropdown = gui.add_dropdown("Scene", self._scene_options(self.state.object_id))
+        self.scene_dropdown.on_update(self._on_scene)
+        limits = session.force_range
+        self.force_sliders = []
+        for axis, name in enumerate(("fx", "fy", "fz")):
+            low, high = float(limits.low[axis]), float(limits.high[axis])
+            slider = gui.add_slider(f"{name} (N)", low, high, step=max((high - low) / 200, 1e-3),
+                                    initial_value=float(limits.clip(self.state.force)[axis]),
+                                    marks=((low, f"{low:.2f}"), (high, f"{high:.2f}")))
+            slider.on_update(self._on_force)
+            self.force_sliders.append(slider)
+        gui.add_markdown(f"Training range: {self._range_text()} ({limits.source})")
+        self.force_text = gui.add_markdown("")
+        self.truth_checkbox = gui.add_checkbox("Ground-truth points", True)
+        self.truth_checkbox.on_update(self._on_truth)
+        self.timing_text = gui.add_markdown("")
+        self.metrics_text = gui.add_markdown("")
+        self.compare_texts, self.compare_bars = [], []
+        for comparison in session.comparisons:
+            self.compare_texts.append(gui.add_markdown(f"**{comparison.method}** `{comparison.run_dir}`"))
+            self.compare_bars.append(gui.add_progress_bar(0.0))
+        self.ply_path = gui.add_text("PLY file", str(Path.cwd() / DEFAULT_PLY))
+        self.save_button = gui.add_button("Save PLY")
+        self.save_button.on_click(self._on_save)
+        self.status_text = gui.add_markdown("Click the mesh to press it there.")
+
+    def _range_text(self) -> str:
+        limits = self.session.force_range
+        return ", ".join(f"{name} [{lo:.2f}, {hi:.2f}]" for name, lo, hi in zip(("fx", "fy", "fz"), limits.low,
+                                                                                  limits.high)) + " N"
+
+    def _scene_options(self, object_id: int) -> tuple[str, ...]:
+        return tuple(scene_option(s, self.session.test_keys) for s in self.session.scenes_of(object_id))
+
+    def _scene_state(self, object_id: int, scene: Scene) -> ViewState:
+        if scene.is_nominal:
+            patch = nominal_contact(self.session.model.extras["trivial_contacts"], object_id)
+            return ViewState(object_id, patch.astype(np.float32), np.zeros(3, np.float32), scene, True)
+        return ViewState(object_id, scene.contact, scene.force.astype(np.float32), scene, False)
+
+    # --- handlers -----------------------------------------------------------------------------------
+
+    def _on_object(self, _event) -> None:
+        with self._lock:
+            if self._syncing:
+                return
+            object_id = self.object_options[self.object_dropdown.value]
+            self._sync(lambda: setattr(self.scene_dropdown, "options", self._scene_options(object_id)))
+            self._apply_scene(object_id, self.session.scenes_of(object_id)[0])
+
+    def _on_scene(self, _event) -> None:
+        with self._lock:
+            if self._syncing:
+                return
+            options = self._scene_options(self.state.object_id)
+            scene = self.session.scenes_of(self.state.object_id)[options.index(self.scene_dropdown.value)]
+            self._apply_scene(self.state.object_id, scene)
+
+    def _apply_scene(self, object_id: int, scene: Scene) -> None:
+        self.state = self._scene_state(object_id, scene)
+        self._set_sliders(self.state.force)
+        self._sync(lambda: setattr(self.scene_dropdown, "value", scene_option(scene, self.session.test_keys)))
+        self._refresh(contact_changed=True)
+
+    def _on_force(self, _event) -> None:
+        with self._lock:
+            if self._syncing:
+                return
+            force = np.array([slider.value for slider in self.force_sliders], np.float32)
+            self.state = dataclasses.replace(self.state, force=force)
+            self._refresh()
+
+    def _on_mesh_click(self, event) -> None:
+        self.press_at(event.ray_origin, event.ray_direction)
+
+    def press_at(self, ray_origin, ray_direction) -> np.ndarray | None:
+        """Presses SSD's shown mesh where the ray (world frame) first meets it; returns that (3,) point."""
+        with self._lock:
+            mesh = to_mesh(self.vertices, self.renderer.template)
+            hit = first_hit(mesh, ray_origin, ray_direction)
+            if hit is None:
+                self.status_text.content = "The click missed the mesh."
+                return None
+            samples, _ = trimesh.sample.sample_surface(mesh, CLICK_SAMPLES, seed=0)
+            object_id = self.state.object_id
+            contact = patch_at(samples, hit, self.session.patch_radius[object_id],
+                               self.session.patch_size[object_id])
+            self.state = dataclasses.replace(self.state, contact=contact, nominal_patch=False)
+            self.status_text.content = (f"Pressed at ({', '.join(f'{v:.3f}' for v in hit)}): "
+                                        f"{len(contact)} contact points.")
+            self._refresh(contact_changed=True)
+            return hit
+
+    def _on_truth(self, _event) -> None:
+        with self._lock:
+            self.truth.visible = self.truth_checkbox.value and self.state.reference is not None
+
+    def _on_save(self, _event) -> None:
+        with self._lock:
+            path = Path(self.ply_path.value).expanduser()
+            try:
+                written = export_mesh(to_mesh(self.vertices, self.renderer.template), path)
+            except OSError as error:
+                self.status_text.content = f"Could not write {path}: {error.strerror or error}"
+                return
+            self.status_text.content = f"Saved {written} ({len(self.vertices)} vertices)."
+
+    # --- rendering ----------------------------------------------------------------------------------
+
+    def _sync(self, change: Callable[[], None]) -> None:
+        """Applies a change to the viewer's own handles with their callbacks silenced."""
+        self._syncing = True
+        try:
+            change()
+        finally:
+            self._syncing = False
+
+    def _set_sliders(self, force: np.ndarray) -> None:
+        clipped = self.session.force_range.clip(force)
+        for slider, value in zip(self.force_sliders, clipped):
+            self._sync(lambda s=slider, v=value: setattr(s, "value", float(v)))
+
+    def _arrow_points(self, state: ViewState) -> np.ndarray:
+        """(1, 2, 3): the force's arrow, ending on the patch's centroid, ARROW_LENGTH for the largest
+        training force."""
+        largest = max(float(np.linalg.norm(np.maximum(np.abs(self.session.force_range.low),
+                                                      np.abs(self.session.force_range.high)))), 1e-6)
+        end = state.contact.mean(axis=0)
+        return np.stack([end - ARROW_LENGTH * state.force / largest, end])[None].astype(np.float32)
+
+    def _refresh(self, contact_changed: bool = False) -> None:
+        """Renders SSD's shape of the state, pushes it, and hands the slow work to the background."""
+        state = self.state
+        start = time.perf_counter()
+        vertices = self.renderer.vertices(state.object_id, state.contact, state.force)
+        if not np.all(np.isfinite(vertices)):
+            self.status_text.content = f"SSD gave non-finite vertices for force {format_force(state.force)}."
+            return
+        self.mesh.vertices = vertices
+        self.vertices = vertices
+        if contact_changed:
+            self.patch.points = state.contact
+            self._show_reference(state.reference)
+        self.arrow.points = self._arrow_points(state)
+        seconds = time.perf_counter() - start
+        self.update_seconds.append(seconds)
+        self.updates += 1
+        self.timing_text.content = (f"Update {1e3 * seconds:.1f} ms (median of the last "
+                                    f"{len(self.update_seconds)}: {1e3 * np.median(self.update_seconds):.1f} ms), "
+                                    f"update #{self.updates}")
+        outside = "" if self.session.force_range.contains(state.force) else " (outside the training range)"
+        self.force_text.content = f"Force {format_force(state.force)}{outside}"
+        self._background.submit((state, vertices))
+
+    def _show_reference(self, scene: Scene | None) -> None:
+        if scene is not None:
+            self.truth.points = scene.surface
+        self.truth.visible = self.truth_checkbox.value and scene is not None
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Blocks until the background work of the latest change is done; False on timeout."""
+        return self._background.wait_idle(timeout)
+
+    # --- background: Chamfer and comparisons ----------------------------------------------------------
+
+    def _background_work(self, item: tuple[ViewState, np.ndarray]) -> None:
+        state, vertices = item
+        try:
+            self._score_ssd(state, vertices)
+            for index, comparison in enumerate(self.session.comparisons):
+                if self._background.has_pending():
+                    return
+                self._show_comparison(index, comparison, state)
+        except Exception as error:  # shown in the page: the server keeps serving
+            self.status_text.content = f"Background work failed: {type(error).__name__}: {error}"
+
+    def _score_ssd(self, state: ViewState, vertices: np.ndarray) -> None:
+        if state.reference is None:
+            self.chamfer["ssd"] = None
+            self.metrics_text.content = "Chamfer x 1e3: no reference scene"
+            return
+        cd = scoring.chamfer_x1e3(to_mesh(vertices, self.renderer.template), state.reference)
+        self.chamfer["ssd"] = cd
+        self.metrics_text.content = (f"Chamfer x 1e3 of SSD: **{cd:.4f}** against {reference_note(state)} "
+                                     f"({scoring.EVAL_SURFACE_POINTS} points)")
+
+    def _show_comparison(self, index: int, comparison: Comparison, state: ViewState) -> None:
+        text, bar = self.compare_texts[index], self.compare_bars[index]
+        title = f"**{comparison.method}** `{comparison.run_dir}`"
+        text.content = f"{title}: rendering..."
+        bar.value, bar.animated = 0.0, True
+        start = time.perf_counter()
+        contact = None if state.nominal_patch else state.contact
+        shape = comparison.module.render(comparison.model, state.object_id, contact, state.force)
+        seconds = time.perf_counter() - start
+        bar.value, bar.animated = 100.0, False
+        name, offset = f"/compare_{index}", (0.0, -COMPARISON_SPACING * (index + 1), 0.0)
+        if index in self.compare_nodes:
+            self.compare_nodes.pop(index).remove()
+        if isinstance(shape, ReconstructionFailure):
+            self.chamfer[comparison.method] = None
+            text.content = f"{title}: no shape ({shape.reason})"
+            return
+        if isinstance(shape, SurfacePoints):
+            node = self.server.scene.add_point_cloud(name, np.asarray(shape.points, np.float32), COMPARE_COLOUR,
+                                                     point_size=0.01, precision="float32", position=offset)
+        else:
+            node = self.server.scene.add_mesh_simple(name, shape.vertices, shape.faces, color=COMPARE_COLOUR,
+                                                     side="double", position=offset)
+        self.compare_nodes[index] = node
+        cd = None if state.reference is None else scoring.chamfer_x1e3(shape, state.reference)
+        self.chamfer[comparison.method] = cd
+        score = "" if cd is None else f", Chamfer x 1e3 **{cd:.4f}**"
+        text.content = f"{title}: {seconds:.2f} s{score}"
+
+
+def serve(session: Session, host: str, port: int) -> Viewer:
+    """A viser server on ``host``:``port`` (0: any free port) showing ``session``."""
+    return Viewer(session, viser.ViserServer(host=host, port=port, verbose=False))
