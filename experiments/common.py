@@ -19,6 +19,27 @@ looks; everything else is here:
 
 Methods come from the registry (``ssd_jax.methods``) and are imported only
 when asked for.
+
+The output folder's files (the rule: no file the harness did not write is
+deleted or overwritten):
+
+* The harness lists every file it writes in the folder in
+  ``harness_files.json`` (relative paths, recorded before the file is
+  written). A folder written before that list existed counts as the
+  harness's its ``metrics.json``, ``table.md`` and the figures and meshes
+  that ``metrics.json`` names.
+* It deletes only listed files: a listed mesh or figure that this run does
+  not write again (a stale one of an earlier run). Anything else in the
+  folder, in ``figures/`` and ``meshes/<method>/`` included, stays as it is.
+* Where it would write a file that exists and is not listed (a user's file
+  of the same name), it refuses (``OutputConflictError``) before writing it,
+  naming the file; ``--fresh`` does not change that.
+* ``metrics.json`` of another run (another experiment, split, options,
+  preset, seed or data) is replaced only with ``--fresh``, and then with a
+  line saying so; without it the run is refused before any training,
+  naming the fields that differ.
+* The folder is locked while the harness writes it (``run.lock``, as a
+  training run's), so two runs on one ``--out`` cannot interleave.
 """
 
 from __future__ import annotations
@@ -27,7 +48,9 @@ import argparse
 import dataclasses
 import datetime
 import json
+import os
 import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -35,7 +58,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ssd_jax import methods, scoring, sim
+from ssd_jax import methods, scoring, sim, training
 from ssd_jax.data import Dataset, Scene, load
 from ssd_jax.io import export_mesh, write_json, write_text
 from ssd_jax.methods import TrainedModel
@@ -44,6 +67,17 @@ METHODS = methods.names()
 METHOD_CHOICES = METHODS + ("all",)
 RESULTS_ROOT = Path("results")
 PROGRESS_CHUNK = 8  # scenes per reconstruct call: the progress bar's step, not a memory bound
+METRICS_FILE = "metrics.json"
+TABLE_FILE = "table.md"
+FIGURES_DIR = "figures"
+MESHES_DIR = "meshes"
+MANIFEST_FILE = "harness_files.json"  # the files the harness wrote in an output folder
+IDENTITY_KEYS = ("experiment", "split", "options", "preset", "seed", "data")  # what makes two runs the same
+
+
+class OutputConflictError(ValueError):
+    """The output folder holds a file the harness did not write where it would write one, or the
+    results of another run; the message names the file."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +189,118 @@ def now_iso() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
+# ---------------------------------------------------------------- the output folder's files
+
+
+def _relative(out_dir: Path, path: Path) -> str:
+    """``path`` relative to ``out_dir``, as the manifest lists it (POSIX separators)."""
+    return Path(path).relative_to(out_dir).as_posix()
+
+
+def harness_document(path: Path) -> dict | None:
+    """The metrics document at ``path`` if it is one the harness writes (a JSON object with
+    ``experiment`` and ``methods``), else None (missing, unreadable or something else)."""
+    try:
+        document = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if not isinstance(document, dict) or not isinstance(document.get("methods"), dict) \
+            or "experiment" not in document:
+        return None
+    return document
+
+
+def owned_files(out_dir: Path) -> set[str]:
+    """The files the harness wrote in ``out_dir`` (relative paths): its manifest; for a folder
+    written before manifests, metrics.json, table.md and the figures and meshes metrics.json names."""
+    manifest = out_dir / MANIFEST_FILE
+    if manifest.exists():
+        try:
+            return set(json.loads(manifest.read_text())["files"])
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as error:
+            raise OutputConflictError(f"{manifest}: unreadable ({error!r}); the harness cannot tell "
+                                      "its files from others: choose another --out") from None
+    previous = harness_document(out_dir / METRICS_FILE)
+    if previous is None:
+        return set()
+    named = {METRICS_FILE, TABLE_FILE, *previous.get("figures", [])}
+    for entry in previous["methods"].values():
+        named.update(scene["mesh"] for scene in entry.get("per_scene", []) if "mesh" in scene)
+    return named
+
+
+def _save_owned(out_dir: Path, files: set[str]) -> None:
+    write_json({"about": "the files the experiments harness wrote in this folder; it deletes or "
+                         "overwrites no other", "files": sorted(files)}, out_dir / MANIFEST_FILE)
+
+
+def _foreign_files_message(out_dir: Path, foreign: Sequence[str]) -> str:
+    shown = ", ".join(str(out_dir / name) for name in foreign[:3])
+    more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+    return (f"{shown}{more}: not written by the harness (not in {out_dir / MANIFEST_FILE}), and the run would "
+            "write there; move them or choose another --out")
+
+
+def claim(out_dir: Path, paths: Iterable[Path]) -> None:
+    """Records ``paths`` (inside ``out_dir``) as the harness's before it writes them; refuses
+    (``OutputConflictError``), recording nothing, where one exists and is not the harness's."""
+    owned = owned_files(out_dir)
+    wanted = {_relative(out_dir, path) for path in paths}
+    foreign = sorted(name for name in wanted - owned if (out_dir / name).exists())
+    if foreign:
+        raise OutputConflictError(_foreign_files_message(out_dir, foreign))
+    if not wanted <= owned or not (out_dir / MANIFEST_FILE).exists():
+        _save_owned(out_dir, owned | wanted)
+
+
+def remove_stale(out_dir: Path, folder: Path, keep: Iterable[Path]) -> None:
+    """Deletes the harness's own files under ``folder`` that are not in ``keep`` (stale ones of an
+    earlier run) and forgets them; a file the harness did not write is never touched."""
+    owned = owned_files(out_dir)
+    prefix = _relative(out_dir, folder) + "/"
+    kept = {_relative(out_dir, path) for path in keep}
+    stale = {name for name in owned if name.startswith(prefix) and name not in kept}
+    for name in stale:
+        (out_dir / name).unlink(missing_ok=True)
+    if stale:
+        _save_owned(out_dir, owned - stale)
+
+
+def identity_differences(previous: dict, identity: dict) -> list[str]:
+    """Where an earlier metrics document's run differs from ``identity``, as ``"split: "known" ->
+    "highest""`` (the data compared as resolved files)."""
+    differences = []
+    for key in IDENTITY_KEYS:
+        before, now = previous.get(key), identity.get(key)
+        same = (sim.resolve_data_path(before or "") == sim.resolve_data_path(now)) if key == "data" \
+            else before == now
+        if not same:
+            differences.append(f"{key}: {json.dumps(before)} -> {json.dumps(now)}")
+    return differences
+
+
+def check_output_folder(out_dir: Path, identity: dict, method_names: Sequence[str],
+                        scenes: Sequence[Scene], fresh: bool) -> None:
+    """Refuses, before any training, an output folder where the run would overwrite a file the
+    harness did not write (metrics.json, table.md, a mesh of a test scene) or, without ``fresh``,
+    the results of another run; with ``fresh`` it says which results it replaces."""
+    planned = [METRICS_FILE, TABLE_FILE] + [
+        f"{MESHES_DIR}/{name}/{scene_name(*scene.key)}.ply" for name in method_names for scene in scenes]
+    owned = owned_files(out_dir)
+    foreign = [name for name in planned if name not in owned and (out_dir / name).exists()]
+    if foreign:
+        raise OutputConflictError(_foreign_files_message(out_dir, foreign))
+    previous = harness_document(out_dir / METRICS_FILE)
+    differences = [] if previous is None else identity_differences(previous, identity)
+    if differences and not fresh:
+        raise OutputConflictError(
+            f"{out_dir / METRICS_FILE} holds the results of another run ({'; '.join(differences)}); "
+            "pass --fresh to replace them, or choose another --out")
+    if differences:
+        print(f"replacing {out_dir / METRICS_FILE} and {TABLE_FILE}: the results of another run "
+              f"({'; '.join(differences)})", flush=True)
+
+
 def fit_method(module, split, settings: Settings, run_dir: Path) -> tuple[TrainedModel, float]:
     """(trained model, wall seconds): ``fit`` on the split's train scenes into ``run_dir``."""
     started = time.perf_counter()
@@ -201,18 +347,50 @@ def score_method(name: str, scenes: Sequence[Scene], outputs: Sequence, settings
 
 def export_meshes(name: str, per_scene: list[dict], reconstructions: dict, out_dir: Path) -> list[dict]:
     """Writes each scored reconstruction as ``meshes/<method>/<scene>.ply``; returns ``per_scene``
-    with each entry's ``mesh`` path (relative to ``out_dir``) and ``watertight`` flag."""
-    mesh_dir = out_dir / "meshes" / name
-    shutil.rmtree(mesh_dir, ignore_errors=True)  # no stale meshes of an earlier run
-    mesh_dir.mkdir(parents=True)
+    with each entry's ``mesh`` path (relative to ``out_dir``) and ``watertight`` flag.
+
+    The paths are claimed first (a file there that the harness did not write is refused); the
+    harness's own meshes of scenes not written now (an earlier run's) are removed, nothing else.
+    """
+    mesh_dir = out_dir / MESHES_DIR / name
+    keys = [(entry["object_id"], entry["deform_id"]) for entry in per_scene]
+    targets = [mesh_dir / f"{scene_name(*key)}.ply" for key in keys]
+    claim(out_dir, targets)
+    mesh_dir.mkdir(parents=True, exist_ok=True)
     exported = []
-    for entry in per_scene:
-        key = (entry["object_id"], entry["deform_id"])
+    for entry, key, target in zip(per_scene, keys, targets):
         reconstruction = reconstructions[key]
-        path = export_mesh(_exportable(reconstruction), mesh_dir / f"{scene_name(*key)}.ply")
+        path = export_mesh(_exportable(reconstruction), target)
         watertight = bool(getattr(reconstruction, "is_watertight", False))
         exported.append({**entry, "watertight": watertight, "mesh": str(path.relative_to(out_dir))})
+    remove_stale(out_dir, mesh_dir, targets)
     return exported
+
+
+def write_figures(out_dir: Path, scenes: Sequence[Scene], meshes: dict, metrics: dict,
+                  count: int) -> list[Path]:
+    """The run's figures in ``out_dir/figures`` (``experiments.figures.write_run_figures``).
+
+    Drawn into a temporary folder first, then each moved into place once its
+    path is claimed, so that a file there the harness did not write is
+    refused, never overwritten; the harness's own figures not drawn now (an
+    earlier run's) are removed, nothing else.
+    """
+    from experiments import figures
+
+    figure_dir = out_dir / FIGURES_DIR
+    drawing = Path(tempfile.mkdtemp(prefix=".figures-", dir=out_dir))
+    try:
+        drawn = figures.write_run_figures(drawing, scenes, meshes, metrics, count)
+        final = [figure_dir / path.relative_to(drawing) for path in drawn]
+        claim(out_dir, final)
+        for source, target in zip(drawn, final):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(source, target)
+    finally:
+        shutil.rmtree(drawing, ignore_errors=True)  # the temporary folder made here
+    remove_stale(out_dir, figure_dir, final)
+    return final
 
 
 def _exportable(reconstruction):
@@ -276,12 +454,8 @@ def kept_methods(out_dir: Path, identity: dict, rerun: Sequence[str]) -> dict:
     ``--method virdo`` after ``--method ssd`` in one folder keeps SSD's entry,
     provided experiment, split, options, preset, seed and data are the same.
     """
-    path = out_dir / "metrics.json"
-    if not path.is_file():
-        return {}
-    previous = json.loads(path.read_text())
-    same_data = sim.resolve_data_path(previous.get("data", "")) == sim.resolve_data_path(identity["data"])
-    if not same_data or any(previous.get(key) != value for key, value in identity.items() if key != "data"):
+    previous = harness_document(out_dir / METRICS_FILE)
+    if previous is None or identity_differences(previous, identity):
         return {}
     return {name: entry for name, entry in previous["methods"].items() if name not in rerun}
 
@@ -306,6 +480,10 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
               groups: Iterable[str] = ()) -> dict:
     """Runs every method of ``settings`` on ``split`` and writes the run's files to ``out_dir``.
 
+    The folder is locked meanwhile, and its files follow the module
+    docstring's rule (no file the harness did not write is deleted or
+    overwritten; another run's results only with ``--fresh``).
+
     Args:
       experiment: module name, e.g. "force_gen".
       split_name: the name given to ``splits.make``.
@@ -318,14 +496,20 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
     Returns:
       The metrics document written to ``out_dir/metrics.json``.
     """
-    from experiments import figures
-
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with training.run_dir_lock(out_dir):
+        return _run_split_locked(experiment, split_name, split, settings, out_dir, options, render_table,
+                                 groups)
+
+
+def _run_split_locked(experiment: str, split_name: str, split, settings: Settings, out_dir: Path,
+                      options: dict, render_table: Callable[[dict], str], groups: Iterable[str]) -> dict:
+    """``run_split``'s body, run while the folder's lock is held."""
     started_at, started = now_iso(), time.perf_counter()
     identity = {"experiment": experiment, "split": split_name, "options": options,
                 "preset": settings.preset.name, "seed": settings.seed,
                 "data": sim.portable_data_path(settings.data_path)}
+    check_output_folder(out_dir, identity, settings.methods, split.test.scenes, settings.fresh)
     kept = kept_methods(out_dir, identity, settings.methods)
     runs = {name: run_method(name, split, settings, out_dir, groups) for name in settings.methods}
     metrics = {name: kept[name] if name in kept else runs[name].metrics
@@ -333,9 +517,7 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
     meshes = {name: runs[name].meshes if name in runs else load_meshes(out_dir, metrics[name])
               for name in metrics}
     scenes = list(split.test.scenes)
-    shutil.rmtree(out_dir / "figures", ignore_errors=True)  # no stale figures of an earlier run
-    figure_paths = figures.write_run_figures(out_dir / "figures", scenes, meshes, metrics,
-                                             settings.preset.figure_scenes)
+    figure_paths = write_figures(out_dir, scenes, meshes, metrics, settings.preset.figure_scenes)
     document = {
         **identity,
         "units": scoring.UNITS,
@@ -349,8 +531,10 @@ def run_split(experiment: str, split_name: str, split, settings: Settings, out_d
         "finished": now_iso(),
         "wall_seconds": time.perf_counter() - started,
     }
-    write_json(document, out_dir / "metrics.json")
-    write_text(render_table(document), out_dir / "table.md")
+    table = render_table(document)
+    claim(out_dir, [out_dir / METRICS_FILE, out_dir / TABLE_FILE])
+    write_json(document, out_dir / METRICS_FILE)
+    write_text(table, out_dir / TABLE_FILE)
     return document
 
 
