@@ -13,7 +13,9 @@ training; the others in test). The paper's target is object 2;
 
 Writes by default ``results/object_gen/no_deformed`` (k = 0) or
 ``results/object_gen/k<k>`` for the paper's target; another target T goes to
-``..._target<T>``, and ``--target all`` to ``..._all/target<T>`` per object.
+``..._target<T>``, and ``--target all`` to ``..._all/target<T>`` per object. A target without a
+nominal scene is refused for ``--k 0``, before any training: nothing of it
+would be in its training set.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import argparse
 from pathlib import Path
 
 from experiments import common, paper_numbers, tables
+from ssd_jax import methods
 
 EXPERIMENT = "object_gen"
 KS = (0,) + paper_numbers.TABLE_III_KS
@@ -84,10 +87,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     else:
         suffix = "" if target == paper_numbers.PAPER_TARGET_OBJECT else f"_target{target}"
         runs = [(target, args.out or common.default_out(EXPERIMENT, stem + suffix))]
-    documents = []
+    planned = []
     for object_id, out_dir in runs:
         options = split_options(args.k, object_id, settings.seed)
         split = common.make_split(split_name(args.k), dataset, **options)
+        if methods.objects_without_training(split.train, split.test):
+            raise SystemExit(f"error: --k {args.k} --target {object_id}: {settings.data_path} has no nominal scene "
+                             f"of object {object_id}, so its training set shows nothing of the object and its "
+                             "deformations would be answered by an untrained code")
+        planned.append((out_dir, options, split))
+    documents = []
+    for out_dir, options, split in planned:
         document = common.run_split(EXPERIMENT, split_name(args.k), split, settings, out_dir,
                                     options, render_table=render_table)
         common.print_summary(document, out_dir)

@@ -1,23 +1,44 @@
 """Command line of every registered method: train on a split, render a shape, evaluate a run.
 
-    python -m ssd_jax train --method ssd|virdo --data PATH --split NAME --out RUN
-                            [--preset cpu] [--option k=v ...] [--seed N] [--fresh]
-    python -m ssd_jax render --run RUN --object I --force FX,FY,FZ [--contact FILE] --out mesh.ply
-    python -m ssd_jax evaluate --run RUN [--points N]
+    python -m ssd_jax [--debug] train --method ssd|virdo|nearest --data PATH --split NAME --out RUN
+                                      [--preset cpu] [--option k=v ...] [--seed N] [--fresh]
+    python -m ssd_jax [--debug] render --run RUN --object I --force FX,FY,FZ [--contact FILE] --out mesh.ply
+    python -m ssd_jax [--debug] evaluate --run RUN [--points N]
 
-``train`` records the method, data path, split and its options in
-``RUN/cli.json``; ``render`` and ``evaluate`` read the method from there.
+``train`` refuses a split whose test set holds an object without any training
+scene, trains, then records in ``RUN/cli.json`` the method, the data path, a
+fingerprint of the data's content (``data_fingerprint``), the split and its
+options, and what the training set shows of each object
+(``methods.training_range``: scene counts, force and contact ranges).
+``render`` and ``evaluate`` read the method from there. Without ``--data``
+the simulator's ``paper`` dataset is used (generated and cached on first use).
+
+``render`` refuses an object without training scenes and contact points
+outside the data's normalised frame [-1, 1]^3, warns (on stderr) when the
+force or the contact leaves the object's training range or the shape
+reaches far past the frame, and writes ``--out`` (atomically) only for a
+shape whose every vertex is finite: on a refusal an existing file is left as
+it was. ``--contact`` is a ``.npy`` (C, 3) array or a text file of C rows
+"x y z" in the normalised frame; without it the object's nominal contact is
+used.
+
 ``evaluate`` scores the split's test scenes (``ssd_jax.scoring``: Chamfer x
 1e3, F-score, normal consistency; nominal and deformed apart) and writes
-``RUN/metrics.json``. Without ``--data`` the simulator's ``paper`` dataset is
-used (generated and cached on first use). ``--contact`` is a ``.npy`` (C, 3)
-array or a text file of C rows "x y z" in the normalised frame; without it
-the object's nominal contact is used.
+``RUN/metrics.json`` atomically as strict JSON. It refuses, leaving an
+existing ``metrics.json`` as it was, when the data at the recorded path no
+longer has the recorded fingerprint, and when every test scene fails and a
+``metrics.json`` is there to lose (without one, the failures are written).
+
+A refusal or an error of the input (``DataError``, invalid JSON, a missing
+file) is one line on stderr, ``error: ...``, with exit status 1 (argparse's
+usage errors: 2); ``--debug`` shows the traceback of an error instead.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -26,10 +47,28 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax import methods, scoring
-from ssd_jax.io import export_mesh, write_json
+from ssd_jax.io import export_mesh, read_json, write_json
 from ssd_jax.viewer import command_view
 
 CLI_FILE = "cli.json"
+METRICS_FILE = "metrics.json"
+RECORD_FIELDS = {"method": str, "data": str, "split": str, "options": dict}  # cli.json's required fields
+USER_ERRORS = (ValueError, OSError)  # DataError and invalid JSON are ValueErrors, a missing file an OSError
+SEED_LIMIT = 2**31  # seeds 0 <= N < 2^31: every method's PRNG keys (seed and seed + 1) stay distinct
+MAX_EVAL_POINTS = 1_000_000  # points per mesh evaluate may draw (100x the tables' 10,000)
+MAX_CONTACT_FILE_BYTES = 16 * 2**20  # a contact file larger than this is refused before it is read
+MAX_CONTACT_POINTS = 100_000
+SHAPE_REACH_WARNING = 0.1  # a rendered shape reaching this far past the frame [-1, 1]^3 is warned about
+
+
+def refuse(message: str) -> None:
+    """Ends the command with ``error: message`` on stderr and exit status 1."""
+    raise SystemExit(f"error: {message}")
+
+
+def warn(message: str) -> None:
+    """A warning on stderr; the command goes on."""
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def _parse_option(text: str) -> tuple[str, object]:
@@ -48,21 +87,74 @@ def _parse_force(text: str) -> np.ndarray:
     except ValueError:
         raise argparse.ArgumentTypeError(f"--force {text!r}: expected three numbers FX,FY,FZ") from None
     if force.shape != (3,) or not np.all(np.isfinite(force)):
-        raise argparse.ArgumentTypeError(f"--force {text!r}: expected three finite numbers FX,FY,FZ")
+        raise argparse.ArgumentTypeError(f"--force {text!r}: expected three finite (float32) numbers FX,FY,FZ")
     return force
 
 
+def _bounded_int(low: int, high: int):
+    """An argparse type: an integer from ``low`` to ``high``, both included."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be an integer from {low:,} to {high:,}, got {text}")
+        return value
+
+    return parse
+
+
+def _read_contact_array(path: Path) -> np.ndarray:
+    """The raw array of a contact file (.npy, or text rows); refuses a file it cannot read as one."""
+    if not path.is_file():
+        refuse(f"--contact {path}: no such file")
+    if path.stat().st_size > MAX_CONTACT_FILE_BYTES:
+        refuse(f"--contact {path}: {path.stat().st_size:,} bytes, more than the {MAX_CONTACT_FILE_BYTES:,} a "
+               "contact file may have")
+    try:
+        return np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.loadtxt(path, ndmin=2)
+    except (ValueError, OSError, EOFError) as error:
+        refuse(f"--contact {path}: not a .npy array or a text file of rows 'x y z' ({error})")
+
+
 def _load_contact(path: Path) -> np.ndarray:
-    contact = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, ndmin=2)
-    contact = np.asarray(contact, np.float32)
-    if contact.ndim != 2 or contact.shape[1] != 3 or len(contact) == 0:
-        raise SystemExit(f"{path}: contact points must be a non-empty (C, 3) array, got {contact.shape}")
+    """(C, 3) float32 contact points of a file, refused unless finite, real and inside [-1, 1]^3."""
+    raw = _read_contact_array(path)
+    if raw.dtype.kind not in "fiu":
+        refuse(f"{path}: contact points must be real numbers, got dtype {raw.dtype}")
+    if raw.ndim != 2 or raw.shape[1] != 3 or len(raw) == 0:
+        refuse(f"{path}: contact points must be a non-empty (C, 3) array, got {raw.shape}")
+    if len(raw) > MAX_CONTACT_POINTS:
+        refuse(f"{path}: {len(raw):,} contact points, more than {MAX_CONTACT_POINTS:,}")
+    with np.errstate(over="ignore"):
+        contact = raw.astype(np.float32)
     if not np.all(np.isfinite(contact)):
-        raise SystemExit(f"{path}: contact points hold NaN/inf values")
+        refuse(f"{path}: contact points hold NaN/inf values (or values beyond float32)")
+    if methods.outside_frame(contact) > 0:
+        refuse(f"{path}: contact points reach |coordinate| {float(np.max(np.abs(contact))):.4g}, outside the "
+               f"data's normalised frame [-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3")
     return contact
 
 
+def data_fingerprint(dataset) -> str:
+    """16 hex digits of the SHA-256 of every scene's fields (ids, arrays with their shapes, scale), in
+    order: the data's content, whatever file format or zip timestamps hold it."""
+    digest = hashlib.sha256()
+    for scene in dataset:
+        for field in dataclasses.fields(scene):
+            value = getattr(scene, field.name)
+            if isinstance(value, np.ndarray):
+                digest.update(f"{field.name}{value.shape}{value.dtype}".encode())
+                digest.update(np.ascontiguousarray(value).tobytes())
+            else:
+                digest.update(f"{field.name}={value!r}".encode())
+    return digest.hexdigest()[:16]
+
+
 def _dataset(data: str | None):
+    """(dataset, resolved path) of ``--data`` (None: the simulator's cached ``paper`` dataset)."""
     from ssd_jax.data import load
 
     if data is None:
@@ -73,73 +165,187 @@ def _dataset(data: str | None):
 
 
 def _recorded(run_dir: Path) -> dict:
-    """The run's ``cli.json``: method, data, split, options."""
+    """The run's ``cli.json`` (method, data, fingerprint, split, options, training range), checked."""
     cli_path = run_dir / CLI_FILE
+    if not run_dir.is_dir():
+        refuse(f"--run {run_dir}: no such directory")
     if not cli_path.exists():
-        raise SystemExit(f"{cli_path}: missing; was {run_dir} trained with 'python -m ssd_jax train'?")
-    return json.loads(cli_path.read_text())
+        refuse(f"{cli_path}: missing; was {run_dir} trained with 'python -m ssd_jax train'?")
+    record = read_json(cli_path)
+    if not isinstance(record, dict):
+        refuse(f"{cli_path}: expected a JSON object, got {type(record).__name__}")
+    for field, kind in RECORD_FIELDS.items():
+        if not isinstance(record.get(field), kind):
+            refuse(f"{cli_path}: field {field!r} is missing or not a JSON {kind.__name__}")
+    if record["method"] not in methods.REGISTRY:
+        refuse(f"{cli_path}: field 'method' is {record['method']!r}, not one of {', '.join(methods.names())}")
+    return record
+
+
+def _well_formed_range(ranges) -> bool:
+    """Whether a recorded training range has ``methods.training_range``'s layout."""
+    try:
+        for key, entry in ranges.items():
+            int(key)
+            if int(entry["nominal_scenes"]) + int(entry["deformed_scenes"]) < 1:
+                return False
+            if entry["deformed_scenes"]:
+                np.asarray(entry["force_norm"], np.float64).reshape(2)
+                for name in ("force_low", "force_high", "contact_low", "contact_high"):
+                    np.asarray(entry[name], np.float64).reshape(3)
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return False
+    return True
+
+
+def _training_range(record: dict, run_dir: Path) -> dict:
+    """The run's ``methods.training_range``: recorded in cli.json, or (a run trained before it was
+    recorded) computed from the recorded data and split."""
+    from ssd_jax.data import splits
+
+    if "training_range" not in record:
+        dataset, _ = _dataset(record["data"])
+        return methods.training_range(splits.make(record["split"], dataset, **record["options"]).train)
+    ranges = record["training_range"]
+    if not isinstance(ranges, dict) or not _well_formed_range(ranges):
+        refuse(f"{run_dir / CLI_FILE}: field 'training_range' does not have the layout that train records")
+    return ranges
+
+
+def _invalid_json(run_dir: Path) -> str | None:
+    """The first JSON file of a run that does not parse, named with where it breaks; None if all do."""
+    for path in sorted(run_dir.rglob("*.json")):
+        try:
+            read_json(path)
+        except ValueError as error:
+            return str(error)
+    return None
+
+
+def _load_model(method, run_dir: Path) -> methods.TrainedModel:
+    """``method.load(run_dir)``, with a JSON record of the run that does not parse named."""
+    try:
+        return method.load(run_dir)
+    except json.JSONDecodeError as error:
+        raise ValueError(_invalid_json(run_dir) or f"{run_dir}: a JSON record of the run is not valid "
+                         f"JSON ({error})") from error
 
 
 def command_train(args: argparse.Namespace) -> None:
+    """``train``: fit the method on the split's training set, then record the run in cli.json."""
     from ssd_jax.data import splits
 
     method = methods.get(args.method)
     if args.preset not in method.PRESETS:
-        raise SystemExit(f"--preset {args.preset!r}: method {args.method} has presets "
-                         f"{', '.join(method.PRESETS)}")
+        refuse(f"--preset {args.preset!r}: method {args.method} has presets {', '.join(method.PRESETS)}")
     dataset, data_path = _dataset(args.data)
     options = dict(args.option)
     split = splits.make(args.split, dataset, **options)
+    untrained = methods.objects_without_training(split.train, split.test)
+    if untrained:
+        refuse(f"--split {args.split} {' '.join(f'{k}={v}' for k, v in options.items())}: the test scenes of "
+               f"object(s) {', '.join(map(str, untrained))} have no scene of their object in the training "
+               f"set of {data_path} (no nominal scene?); they would be answered by untrained codes")
     out = Path(args.out)
-    write_json({"method": args.method, "data": data_path, "split": args.split, "options": options},
-               out / CLI_FILE)
     model = method.fit(split.train, out, preset=args.preset, seed=args.seed, fresh=args.fresh)
+    write_json({"method": args.method, "data": data_path, "data_fingerprint": data_fingerprint(dataset),
+                "split": args.split, "options": options, "training_range": methods.training_range(split.train)},
+               out / CLI_FILE)
     print(f"trained {args.method}: {model.epochs} epochs on {len(split.train)} scenes in "
           f"{model.train_seconds:.1f} s ({model.num_params:,} parameters); run: {out}")
 
 
+def _kept_or_not(path: Path) -> str:
+    """What a refusal did to ``path``: nothing, whether or not it exists."""
+    return f"{path} left as it was" if path.exists() else f"{path} not written"
+
+
 def command_render(args: argparse.Namespace) -> None:
-    run_dir = Path(args.run)
-    method = methods.get(_recorded(run_dir)["method"])
-    model = method.load(run_dir)
+    """``render``: one shape of a trained object as a PLY, or a refusal that writes nothing."""
+    run_dir, out = Path(args.run), Path(args.out)
+    recorded = _recorded(run_dir)
+    ranges = _training_range(recorded, run_dir)
+    if str(args.object) not in ranges:
+        refuse(f"--object {args.object}: object {args.object} has no trained code; {run_dir} was trained on "
+               f"object(s) {', '.join(sorted(ranges, key=int))}")
     contact = None if args.contact is None else _load_contact(Path(args.contact))
+    for message in methods.extrapolation_warnings(ranges, args.object, contact, args.force):
+        warn(f"{message}; the shape is an extrapolation")
+    method = methods.get(recorded["method"])
+    model = _load_model(method, run_dir)
     method.render(model, args.object, contact, args.force)  # compile
     start = time.perf_counter()
-    mesh = method.render(model, args.object, contact, args.force)
+    shape = method.render(model, args.object, contact, args.force)
     milliseconds = 1e3 * (time.perf_counter() - start)
-    if isinstance(mesh, methods.ReconstructionFailure):
-        raise SystemExit(f"no mesh for object {args.object}: {mesh.reason}")
-    if isinstance(mesh, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
+    shape = methods.finite_or_failure(shape, args.object, None)
+    if isinstance(shape, methods.ReconstructionFailure):
+        refuse(f"no mesh for object {args.object}: {shape.reason}; {_kept_or_not(out)}")
+    points = shape.points if isinstance(shape, methods.SurfacePoints) else shape.vertices
+    reach = methods.outside_frame(points)
+    if reach > SHAPE_REACH_WARNING:
+        warn(f"the shape reaches |coordinate| {methods.FRAME_HALF_WIDTH + reach:.4g}, far outside the data's "
+             f"frame [-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3")
+    if isinstance(shape, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
         import trimesh
 
-        path = export_mesh(trimesh.PointCloud(mesh.points), args.out)
-        print(f"{path}: {len(mesh.points)} surface points (a point cloud), in {milliseconds:.1f} ms")
+        path = export_mesh(trimesh.PointCloud(shape.points), out)
+        print(f"{path}: {len(shape.points)} surface points (a point cloud), in {milliseconds:.1f} ms")
         return
-    path = export_mesh(mesh, args.out)
-    print(f"{path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight "
-          f"{mesh.is_watertight}, rendered in {milliseconds:.1f} ms")
+    path = export_mesh(shape, out)
+    print(f"{path}: {len(shape.vertices)} vertices, {len(shape.faces)} faces, watertight "
+          f"{shape.is_watertight}, rendered in {milliseconds:.1f} ms")
+
+
+def _check_fingerprint(recorded: dict, fingerprint: str, data_path: str, run_dir: Path) -> None:
+    """Refuses data whose content is not what the run was trained on (a legacy run: a warning)."""
+    cli_path = run_dir / CLI_FILE
+    if "data_fingerprint" not in recorded:
+        warn(f"{cli_path} records no data fingerprint (a run trained before they were recorded): {data_path} "
+             "is scored as it is now, unverified")
+    elif recorded["data_fingerprint"] != fingerprint:
+        refuse(f"{data_path}: the data file changed since {run_dir} was trained (content fingerprint "
+               f"{fingerprint}, {cli_path} records {recorded['data_fingerprint']}); restore the file or "
+               f"retrain; {_kept_or_not(run_dir / METRICS_FILE)}")
+
+
+def _all_failed(failures: list[dict], metrics_path: Path) -> str:
+    """The refusal of an evaluation in which every scene failed, with the first reasons."""
+    reasons = "; ".join(f"object {f['object_id']}, {'nominal' if f['deform_id'] is None else f['deform_id']}: "
+                        f"{f['reason']}" for f in failures[:2])
+    more = f"; and {len(failures) - 2} more" if len(failures) > 2 else ""
+    return (f"every one of the {len(failures)} test scenes failed ({reasons}{more}); "
+            f"{_kept_or_not(metrics_path)}")
 
 
 def command_evaluate(args: argparse.Namespace) -> None:
+    """``evaluate``: score the run on its split's test scenes into metrics.json, or refuse."""
     from ssd_jax.data import splits
 
     run_dir = Path(args.run)
+    metrics_path = run_dir / METRICS_FILE
     recorded = _recorded(run_dir)
     method = methods.get(recorded["method"])
-    dataset, _ = _dataset(recorded["data"])
+    dataset, data_path = _dataset(recorded["data"])
+    fingerprint = data_fingerprint(dataset)
+    _check_fingerprint(recorded, fingerprint, data_path, run_dir)
     split = splits.make(recorded["split"], dataset, **recorded["options"])
-    model = method.load(run_dir)
     scenes = list(split.test.scenes)
+    if not scenes:
+        refuse(f"split {recorded['split']} of {data_path} has no test scenes; {_kept_or_not(metrics_path)}")
+    model = _load_model(method, run_dir)
     per_scene, failures = scoring.score_all(method.reconstruct(model, scenes), scenes, args.points)
+    if not per_scene and metrics_path.exists():
+        refuse(_all_failed(failures, metrics_path))
     metrics = {
         "method": recorded["method"], "split": recorded["split"], "data": recorded["data"],
+        "data_fingerprint": fingerprint,
         "units": scoring.UNITS, "eval_points": args.points, "eval_seed": scoring.EVAL_SEED,
         **scoring.summary(per_scene, failures), "per_scene": per_scene, "failures": failures,
         **{group: scoring.group_summary(per_scene, failures, keep)
            for group, keep in scoring.SCENE_GROUPS.items()},
         "params": model.num_params, "train_seconds": model.train_seconds, "epochs": model.epochs,
     }
-    write_json(metrics, run_dir / "metrics.json")
+    write_json(metrics, metrics_path)
     for group in scoring.SCENE_GROUPS:
         entry = metrics[group]
         if entry["cd_mean"] is not None:
@@ -148,18 +354,19 @@ def command_evaluate(args: argparse.Namespace) -> None:
     cd = "no scene scored" if metrics["cd_mean"] is None else (
         f"{metrics['cd_mean']:.4f} +- {metrics['cd_std']:.4f}")
     print(f"all       {cd} ({metrics['units']}, {args.points} points per mesh); failures: "
-          f"{len(failures)}; written {run_dir / 'metrics.json'}")
+          f"{len(failures)}; written {metrics_path}")
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
+def _one_line(error: BaseException) -> str:
+    """An error's message on one line (its type's name when it has none)."""
+    text = " ".join(str(error).split())
+    return text or type(error).__name__
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Parses ``argv`` and runs its command; an input error ends in one line unless ``--debug``."""
     parser = argparse.ArgumentParser(prog="python -m ssd_jax", description=__doc__.split("\n")[0])
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     commands = parser.add_subparsers(dest="command", required=True)
 
     train = commands.add_parser("train", help="train a method on a split of a dataset")
@@ -170,22 +377,23 @@ def main(argv: list[str] | None = None) -> None:
                        metavar="KEY=VALUE", help="split option, e.g. target=2 or k=3")
     train.add_argument("--out", required=True, help="run directory")
     train.add_argument("--preset", default="cpu", help="training budget: paper, cpu or smoke")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=_bounded_int(0, SEED_LIMIT - 1), default=0, help="0 <= N < 2^31")
     train.add_argument("--fresh", action="store_true", help="discard a run found in --out")
     train.set_defaults(handler=command_train)
 
     render = commands.add_parser("render", help="render a mesh of an object under a force")
     render.add_argument("--run", required=True)
     render.add_argument("--object", type=int, required=True)
-    render.add_argument("--force", type=_parse_force, required=True, metavar="FX,FY,FZ")
+    render.add_argument("--force", type=_parse_force, required=True, metavar="FX,FY,FZ",
+                        help="the force; with a leading minus write --force=-1,0,0")
     render.add_argument("--contact", help=".npy or text file of (C, 3) contact points")
     render.add_argument("--out", required=True, help="output .ply")
     render.set_defaults(handler=command_render)
 
     evaluate = commands.add_parser("evaluate", help="score a run on its split's test scenes")
     evaluate.add_argument("--run", required=True)
-    evaluate.add_argument("--points", type=_positive, default=scoring.EVAL_SURFACE_POINTS,
-                          help="points sampled per mesh")
+    evaluate.add_argument("--points", type=_bounded_int(1, MAX_EVAL_POINTS),
+                          default=scoring.EVAL_SURFACE_POINTS, help="points sampled per mesh")
     evaluate.set_defaults(handler=command_evaluate)
 
     view = commands.add_parser("view", help="serve the interactive viewer of an SSD run (viser, in the browser)")
@@ -198,7 +406,13 @@ def main(argv: list[str] | None = None) -> None:
     view.set_defaults(handler=command_view)
 
     args = parser.parse_args(argv)
-    args.handler(args)
+    try:
+        args.handler(args)
+    except USER_ERRORS as error:
+        if args.debug:
+            raise
+        raise SystemExit(f"error: {_one_line(error)} (python -m ssd_jax --debug {args.command} ... shows "
+                         "the traceback)") from None
 
 
 if __name__ == "__main__":

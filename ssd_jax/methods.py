@@ -16,8 +16,19 @@ exports
                                                 object's nominal contact), force (3,)
 
 A scene the method cannot reconstruct yields a ``ReconstructionFailure``
-with the reason, so that the harness counts it instead of dropping it.
-Adding a method is one package and one line in ``REGISTRY``.
+with the reason, so that the harness counts it instead of dropping it; a
+mesh or point set with a non-finite coordinate is such a failure
+(``finite_or_failure``), never a result. Adding a method is one package and
+one line in ``REGISTRY``.
+
+What a trained method can be asked (for the command line, which records it
+with the run, and for the experiments' refusals):
+
+    objects_without_training(train, test)     test objects no training scene shows: untrained codes
+    training_range(train)                     per object: forces and contact points seen in training
+    extrapolation_warnings(range, object_id, contact, force)
+                                              where a query leaves that range, in words
+    outside_frame(points)                     how far points reach past the data's frame [-1, 1]^3
 """
 
 from __future__ import annotations
@@ -27,12 +38,16 @@ import importlib
 from types import ModuleType
 from typing import Any
 
+import numpy as np
+
 REGISTRY = {
     "ssd": "ssd_jax.ssd",
     "virdo": "ssd_jax.virdo",
     "nearest": "ssd_jax.nearest",
 }
 EXPORTS = ("PRESETS", "fit", "load", "reconstruct", "render")
+FRAME_HALF_WIDTH = 1.0  # the data's normalised frame is [-FRAME_HALF_WIDTH, FRAME_HALF_WIDTH]^3
+CONTACT_MARGIN = 0.05  # normalised units a contact may reach past the box of the training contacts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,3 +103,122 @@ def get(name: str) -> ModuleType:
     if missing:
         raise TypeError(f"method {name!r} ({REGISTRY[name]}) does not export {', '.join(missing)}")
     return module
+
+
+def finite_or_failure(result, object_id: int, deform_id: int | None):
+    """``result`` itself, or a ``ReconstructionFailure`` when it is a mesh or ``SurfacePoints``
+    with a non-finite vertex, point or normal (a NaN mesh is never a result)."""
+    if isinstance(result, ReconstructionFailure):
+        return result
+    if isinstance(result, SurfacePoints):
+        arrays = {"points": result.points, "normals": result.normals}
+    else:
+        arrays = {"vertices": result.vertices}
+    for name, array in arrays.items():
+        bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
+        if bad:
+            return ReconstructionFailure(object_id, deform_id, f"non-finite {name} ({bad} non-finite "
+                                         f"coordinates of {np.size(array)})")
+    return result
+
+
+def objects_without_training(train, test) -> tuple[int, ...]:
+    """The object ids of ``test`` (a Dataset) that no scene of ``train`` shows, sorted: a method
+    would answer them from an untrained object code."""
+    return tuple(sorted(set(test.object_ids) - set(train.object_ids)))
+
+
+def _box(points: np.ndarray) -> tuple[list[float], list[float]]:
+    return np.min(points, 0).astype(float).tolist(), np.max(points, 0).astype(float).tolist()
+
+
+def training_range(train) -> dict[str, dict]:
+    """What a training set (a Dataset) shows a method of each object, as a JSON document.
+
+    Keyed by the object id as a string; each entry: ``nominal_scenes`` and
+    ``deformed_scenes`` (counts), and with deformed scenes ``force_norm``
+    [min, max] of |force|, ``force_low`` / ``force_high`` (3,) per-component
+    bounds of the forces, ``contact_low`` / ``contact_high`` (3,) the box of
+    every contact point. Objects without a training scene are absent.
+    """
+    ranges = {}
+    for object_id in train.object_ids:
+        scenes = [s for s in train if s.object_id == object_id]
+        deformed = [s for s in scenes if not s.is_nominal]
+        entry = {"nominal_scenes": len(scenes) - len(deformed), "deformed_scenes": len(deformed)}
+        if deformed:
+            forces = np.stack([s.force for s in deformed]).astype(np.float64)
+            norms = np.linalg.norm(forces, axis=1)
+            entry["force_norm"] = [float(norms.min()), float(norms.max())]
+            entry["force_low"], entry["force_high"] = _box(forces)
+            entry["contact_low"], entry["contact_high"] = _box(np.concatenate([s.contact for s in deformed]))
+        ranges[str(object_id)] = entry
+    return ranges
+
+
+def _interval(low: float, high: float) -> str:
+    return f"[{low:.4g}, {high:.4g}]"
+
+
+def _force_warnings(entry: dict, object_id: int, force: np.ndarray) -> list[str]:
+    if not np.any(force != 0):
+        return [] if entry["nominal_scenes"] else [
+            f"object {object_id} had no nominal training scene: its zero-force shape was never seen"]
+    if not entry["deformed_scenes"]:
+        return [f"object {object_id} had no deformed training scene: any non-zero force is an "
+                "extrapolation from its nominal shape"]
+    warnings = []
+    norm, (low, high) = float(np.linalg.norm(force.astype(np.float64))), entry["force_norm"]
+    if not low <= norm <= high:
+        warnings.append(f"|force| = {norm:.4g} is outside object {object_id}'s training range "
+                        f"{_interval(low, high)} (its {entry['deformed_scenes']} deformed training scenes)")
+    outside = [f"{axis} = {value:.4g} not in {_interval(lo, hi)}"
+               for axis, value, lo, hi in zip("xyz", force, entry["force_low"], entry["force_high"])
+               if not lo <= value <= hi]
+    if outside:
+        warnings.append(f"force component {', '.join(outside)}: outside object {object_id}'s training forces")
+    return warnings
+
+
+def _contact_warnings(entry: dict, object_id: int, contact: np.ndarray) -> list[str]:
+    if "contact_low" not in entry:
+        return []
+    low = np.asarray(entry["contact_low"]) - CONTACT_MARGIN
+    high = np.asarray(entry["contact_high"]) + CONTACT_MARGIN
+    reach = float(np.max(np.maximum(low - contact, contact - high)))
+    if reach <= 0:
+        return []
+    box = ", ".join(f"{axis} {_interval(lo, hi)}" for axis, lo, hi in
+                    zip("xyz", entry["contact_low"], entry["contact_high"]))
+    return [f"contact points reach {reach + CONTACT_MARGIN:.4g} past the box of object {object_id}'s "
+            f"training contacts ({box})"]
+
+
+def extrapolation_warnings(ranges: dict[str, dict], object_id: int, contact: np.ndarray | None,
+                           force: np.ndarray) -> list[str]:
+    """Where the query (object, contact (C, 3) or None, force (3,)) leaves what training showed of
+    the object (``ranges``: ``training_range``'s document), one sentence each; [] inside it.
+
+    A force outside the range of |force| or outside the per-component bounds
+    of the object's deformed training scenes, a non-zero force on an object
+    trained without deformed scenes, and contact points more than
+    CONTACT_MARGIN past the box of its training contacts are named. An object
+    absent from ``ranges`` is the caller's to refuse.
+    """
+    entry = ranges[str(object_id)]
+    force = np.asarray(force, np.float64).reshape(3)
+    warnings = _force_warnings(entry, object_id, force)
+    if contact is not None:
+        warnings += _contact_warnings(entry, object_id, np.asarray(contact, np.float64).reshape(-1, 3))
+    return warnings
+
+
+def outside_frame(points: np.ndarray) -> float:
+    """How far (max-norm, normalised units) points (N, 3) reach past the data's frame
+    [-FRAME_HALF_WIDTH, FRAME_HALF_WIDTH]^3: 0 when all lie inside, inf for a non-finite point."""
+    points = np.asarray(points, np.float64)
+    if points.size == 0:
+        return 0.0
+    if not np.all(np.isfinite(points)):
+        return float("inf")
+    return max(0.0, float(np.max(np.abs(points))) - FRAME_HALF_WIDTH)

@@ -18,8 +18,9 @@ Summaries (``summary``): for a method on a set of scenes, ``cd_mean``,
 ``cd_std`` (population std over the successful scenes), ``fscore`` (per tau:
 mean, std), ``normal_consistency`` (mean, std), ``num_scenes`` and
 ``num_failures``; None for a mean or std with no successful scene. Failures
-(no mesh, a mesh without area, non-finite vertices) are listed with their
-reason, never dropped.
+(no mesh, a mesh without area, non-finite vertices, any non-finite metric)
+are listed with their reason, never dropped, so a summary holds finite
+numbers only and is strict JSON.
 
     nominal_shape_x1e3(dataset)  per deformed scene, the CD of answering with the
                                  object's nominal shape: how hard the data is
@@ -105,15 +106,18 @@ def score(reconstruction, scene: Scene, num_points: int = EVAL_SURFACE_POINTS,
     except ValueError as error:
         return ReconstructionFailure(scene.object_id, scene.deform_id, str(error))
     forward, backward = nearest_distances_kdtree(points, scene.surface)
-    cd = 1e3 * chamfer_from_distances(forward, backward)
-    if not np.isfinite(cd):
-        return ReconstructionFailure(scene.object_id, scene.deform_id, f"non-finite Chamfer distance ({cd})")
     on = scene.on_surface
-    return {
-        "cd": cd,
+    metrics = {
+        "cd": 1e3 * chamfer_from_distances(forward, backward),
         "fscore": {tau_key(tau): fscore(forward, backward, tau) for tau in FSCORE_TAUS},
         "normal_consistency": normal_consistency(points, normals, scene.points[on], scene.normals[on]),
     }
+    values = {"Chamfer distance": metrics["cd"], "normal consistency": metrics["normal_consistency"],
+              **{f"F-score at {tau}": value for tau, value in metrics["fscore"].items()}}
+    for name, value in values.items():
+        if not np.isfinite(value):
+            return ReconstructionFailure(scene.object_id, scene.deform_id, f"non-finite {name} ({value})")
+    return metrics
 
 
 def chamfer_x1e3(reconstruction, scene: Scene, num_points: int = EVAL_SURFACE_POINTS,

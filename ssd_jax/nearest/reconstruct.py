@@ -25,7 +25,8 @@ def nearest_row(library: Library, object_id: int, force: np.ndarray | None,
                 contact: np.ndarray | None) -> int | str:
     """The library row answering (object, force, contact), or the reason there is none.
 
-    ``force``/``contact`` None (a nominal query) asks for the nominal scene.
+    ``force``/``contact`` None (a nominal query) asks for the nominal scene; a
+    query whose standardised features overflow (a force of 3e38, say) has none.
     """
     of_object = library.object_id == object_id
     if not np.any(of_object):
@@ -35,6 +36,8 @@ def nearest_row(library: Library, object_id: int, force: np.ndarray | None,
         rows = np.flatnonzero(deformed)
         standardise = library.standardiser
         distances = feature_distances(standardise(features(force, contact)), standardise(library.features[rows]))
+        if not np.all(np.isfinite(distances)):
+            return "the query's standardised (force, contact centroid) is not finite"
         return int(rows[np.argmin(distances)])
     nominal = np.flatnonzero(of_object & (library.deform_id == NOMINAL))
     if len(nominal) == 0:

@@ -26,7 +26,7 @@ import trimesh
 
 from ssd_jax.data import Scene
 from ssd_jax.data.packing import pad_contacts
-from ssd_jax.methods import ReconstructionFailure, TrainedModel
+from ssd_jax.methods import ReconstructionFailure, TrainedModel, finite_or_failure
 from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig
 
@@ -200,10 +200,7 @@ def _shapes(model: TrainedModel, requests: list[tuple[int, np.ndarray, np.ndarra
         chosen = [requests[p] for p in renderable]
         vertices = render_shapes(model.params, model.config, *map(list, zip(*chosen)))
         for position, shape in zip(renderable, vertices):
-            if np.all(np.isfinite(shape)):
-                results[position] = to_mesh(shape, template)
-            else:
-                results[position] = ReconstructionFailure(*labels[position], "non-finite vertices")
+            results[position] = finite_or_failure(to_mesh(shape, template), *labels[position])
     return results
 
 
