@@ -53,7 +53,9 @@ from ssd_jax.viewer import command_view
 CLI_FILE = "cli.json"
 METRICS_FILE = "metrics.json"
 RECORD_FIELDS = {"method": str, "data": str, "split": str, "options": dict}  # cli.json's required fields
-USER_ERRORS = (ValueError, OSError)  # DataError and invalid JSON are ValueErrors, a missing file an OSError
+# DataError, invalid JSON and a refused run directory are ValueErrors, a missing file an OSError, a
+# training stopped by a non-finite loss a FloatingPointError.
+USER_ERRORS = (ValueError, OSError, FloatingPointError)
 SEED_LIMIT = 2**31  # seeds 0 <= N < 2^31: every method's PRNG keys (seed and seed + 1) stay distinct
 MAX_EVAL_POINTS = 1_000_000  # points per mesh evaluate may draw (100x the tables' 10,000)
 MAX_CONTACT_FILE_BYTES = 16 * 2**20  # a contact file larger than this is refused before it is read
@@ -198,18 +200,35 @@ def _well_formed_range(ranges) -> bool:
     return True
 
 
-def _training_range(record: dict, run_dir: Path) -> dict:
+def _training_range(record: dict, run_dir: Path) -> dict | None:
     """The run's ``methods.training_range``: recorded in cli.json, or (a run trained before it was
-    recorded) computed from the recorded data and split."""
+    recorded) computed from the recorded data and split; None, with a warning, when neither can."""
     from ssd_jax.data import splits
 
-    if "training_range" not in record:
+    if "training_range" in record:
+        ranges = record["training_range"]
+        if not isinstance(ranges, dict) or not _well_formed_range(ranges):
+            refuse(f"{run_dir / CLI_FILE}: field 'training_range' does not have the layout that train records")
+        return ranges
+    try:
         dataset, _ = _dataset(record["data"])
         return methods.training_range(splits.make(record["split"], dataset, **record["options"]).train)
-    ranges = record["training_range"]
-    if not isinstance(ranges, dict) or not _well_formed_range(ranges):
-        refuse(f"{run_dir / CLI_FILE}: field 'training_range' does not have the layout that train records")
-    return ranges
+    except USER_ERRORS as error:
+        warn(f"{run_dir / CLI_FILE} records no training range and its recorded data cannot give one "
+             f"({_one_line(error)}); the query is not checked against the training scenes")
+        return None
+
+
+def _check_query(ranges: dict | None, run_dir: Path, object_id: int, contact: np.ndarray | None,
+                 force: np.ndarray) -> None:
+    """Refuses an object without training scenes; warns where the query leaves the training range."""
+    if ranges is None:
+        return
+    if str(object_id) not in ranges:
+        refuse(f"--object {object_id}: object {object_id} has no trained code; {run_dir} was trained on "
+               f"object(s) {', '.join(sorted(ranges, key=int))}")
+    for message in methods.extrapolation_warnings(ranges, object_id, contact, force):
+        warn(f"{message}; the shape is an extrapolation")
 
 
 def _invalid_json(run_dir: Path) -> str | None:
@@ -222,10 +241,11 @@ def _invalid_json(run_dir: Path) -> str | None:
     return None
 
 
-def _load_model(method, run_dir: Path) -> methods.TrainedModel:
-    """``method.load(run_dir)``, with a JSON record of the run that does not parse named."""
+def _naming_invalid_json(run_dir: Path, call):
+    """``call()`` (a method reading the run in ``run_dir``), with a JSON record of the run that does
+    not parse named."""
     try:
-        return method.load(run_dir)
+        return call()
     except json.JSONDecodeError as error:
         raise ValueError(_invalid_json(run_dir) or f"{run_dir}: a JSON record of the run is not valid "
                          f"JSON ({error})") from error
@@ -247,7 +267,8 @@ def command_train(args: argparse.Namespace) -> None:
                f"object(s) {', '.join(map(str, untrained))} have no scene of their object in the training "
                f"set of {data_path} (no nominal scene?); they would be answered by untrained codes")
     out = Path(args.out)
-    model = method.fit(split.train, out, preset=args.preset, seed=args.seed, fresh=args.fresh)
+    model = _naming_invalid_json(out, lambda: method.fit(split.train, out, preset=args.preset, seed=args.seed,
+                                                          fresh=args.fresh))
     write_json({"method": args.method, "data": data_path, "data_fingerprint": data_fingerprint(dataset),
                 "split": args.split, "options": options, "training_range": methods.training_range(split.train)},
                out / CLI_FILE)
@@ -264,15 +285,10 @@ def command_render(args: argparse.Namespace) -> None:
     """``render``: one shape of a trained object as a PLY, or a refusal that writes nothing."""
     run_dir, out = Path(args.run), Path(args.out)
     recorded = _recorded(run_dir)
-    ranges = _training_range(recorded, run_dir)
-    if str(args.object) not in ranges:
-        refuse(f"--object {args.object}: object {args.object} has no trained code; {run_dir} was trained on "
-               f"object(s) {', '.join(sorted(ranges, key=int))}")
     contact = None if args.contact is None else _load_contact(Path(args.contact))
-    for message in methods.extrapolation_warnings(ranges, args.object, contact, args.force):
-        warn(f"{message}; the shape is an extrapolation")
+    _check_query(_training_range(recorded, run_dir), run_dir, args.object, contact, args.force)
     method = methods.get(recorded["method"])
-    model = _load_model(method, run_dir)
+    model = _naming_invalid_json(run_dir, lambda: method.load(run_dir))
     method.render(model, args.object, contact, args.force)  # compile
     start = time.perf_counter()
     shape = method.render(model, args.object, contact, args.force)
@@ -332,7 +348,7 @@ def command_evaluate(args: argparse.Namespace) -> None:
     scenes = list(split.test.scenes)
     if not scenes:
         refuse(f"split {recorded['split']} of {data_path} has no test scenes; {_kept_or_not(metrics_path)}")
-    model = _load_model(method, run_dir)
+    model = _naming_invalid_json(run_dir, lambda: method.load(run_dir))
     per_scene, failures = scoring.score_all(method.reconstruct(model, scenes), scenes, args.points)
     if not per_scene and metrics_path.exists():
         refuse(_all_failed(failures, metrics_path))

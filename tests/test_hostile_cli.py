@@ -224,7 +224,8 @@ def test_smaller_cases_object_gen_k0_without_a_nominal_scene_is_refused(tmp_path
 
 
 @pytest.mark.parametrize("record", ["config.json", cli.CLI_FILE])
-def test_smaller_cases_invalid_json_in_a_run_record_names_the_file(run_copy, record, tmp_path, capsys):
+def test_smaller_cases_invalid_json_in_a_run_record_names_the_file(trained, run_copy, record, tmp_path, capsys):
+    data = trained.data
     path = run_copy / record
     path.write_text(path.read_text()[:-10])
     out = tmp_path / "shape.ply"
@@ -232,6 +233,9 @@ def test_smaller_cases_invalid_json_in_a_run_record_names_the_file(run_copy, rec
                                "--out", str(out)])
     assert code.startswith(f"error: {path}: not valid JSON (") and "\n" not in code
     assert not out.exists()
+    if record == "config.json":  # train reads it too, to resume the run
+        code, _ = refusal(capsys, ["train", "--data", str(data), "--out", str(run_copy), "--preset", "smoke"])
+        assert code.startswith(f"error: {path}: not valid JSON (") and "\n" not in code
 
 
 def test_smaller_cases_a_data_error_is_one_line_and_debug_shows_the_traceback(trained, tmp_path, capsys):
