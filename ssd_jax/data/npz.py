@@ -26,7 +26,8 @@ memory nor load as different data:
   be within the limit and equal to what its entry holds; its dtype must be
   real numbers (integers for ids and counts, text for ``object_names``), never
   complex, object or structured;
-- every entry is one of the layout's, none twice, and the scene entries are
+- every entry is one of the layout's, none twice, packed in no more bytes
+  than the file has, and the scene entries are
   exactly ``scene0`` to ``scene{num_scenes - 1}``;
 - ids and counts are 0-d integers, ``deform_id`` at least -1.
 """
@@ -92,6 +93,9 @@ def _entries(archive: zipfile.ZipFile, path: Path, file_size: int) -> dict[str, 
             raise DataError(f"{path}: unexpected entry '{info.filename}' (not part of the dataset layout)")
         if key in entries:
             raise DataError(f"{path}: entry '{info.filename}' appears twice")
+        if info.compress_size > file_size:  # zipfile reads up to the packed size at once
+            raise DataError(f"{path}: entry '{info.filename}' declares {info.compress_size} packed bytes, "
+                            f"more than the file's {file_size}")
         entries[key] = info
     unpacked = sum(info.file_size for info in entries.values())
     if unpacked > MAX_UNPACKED_BYTES:

@@ -297,8 +297,9 @@ class _TensorFileReader:
             info = archive.getinfo(name)
         except KeyError:
             raise DataError(f"{self._path}: torch.save archive has no record '{name}'") from None
-        if info.file_size > self._size:
-            raise DataError(f"{self._path}: zip record '{name}' declares {info.file_size} bytes, "
+        declared = max(info.file_size, info.compress_size)  # zipfile reads up to the packed size at once
+        if declared > self._size:
+            raise DataError(f"{self._path}: zip record '{name}' declares {declared} bytes, "
                             f"more than the file's {self._size}")
         return info, io.BytesIO(archive.read(info))
 

@@ -232,6 +232,24 @@ def test_torch_save_zip_record_smaller_than_its_storage_is_refused(tmp_path):
     assert_refused(path, r"zip record 'source/data/0' holds 952 bytes, its storage declares 120 DoubleStorage")
 
 
+def with_packed_size(data: bytes, name: str, packed: int) -> bytes:
+    """A zip's bytes with the central directory's packed size of record ``name`` replaced."""
+    for record in re.finditer(rb"PK\x01\x02", data):
+        start = record.start()
+        name_length = struct.unpack_from("<H", data, start + 28)[0]
+        if data[start + 46:start + 46 + name_length] == name.encode():
+            return data[:start + 20] + struct.pack("<I", packed) + data[start + 24:]
+    raise AssertionError(f"no record {name}")
+
+
+def test_torch_save_zip_record_declaring_more_packed_bytes_than_the_file_is_refused(tmp_path):
+    source = tmp_path / "source.pkl"
+    torch.save({"train": {0: {"nominal": valid_scene()}}}, source)
+    path = tmp_path / "packed.pkl"
+    path.write_bytes(with_packed_size(source.read_bytes(), "source/data/1", 2**31 - 1))
+    assert_refused(path, f"zip record 'source/data/1' declares {2**31 - 1} bytes, more than the file's")
+
+
 # npz (case 7)
 
 
@@ -352,3 +370,7 @@ def test_deform_id_below_minus_1_is_refused_not_read_as_nominal(npz_file, tmp_pa
     assert_refused(path, r"field 'scene1/deform_id' is -5, expected -1 \(nominal\) or >= 0")
 
 
+def test_npz_entry_declaring_more_packed_bytes_than_the_file_is_refused(npz_file, tmp_path):
+    path = tmp_path / "packed.npz"
+    path.write_bytes(with_packed_size(npz_file.read_bytes(), "scene2/sdf.npy", 2**31 - 1))
+    assert_refused(path, f"entry 'scene2/sdf.npy' declares {2**31 - 1} packed bytes, more than the file's")
