@@ -123,6 +123,19 @@ def test_meshes_that_lie_a_force_inside_the_training_range_gives_no_warning(trai
     assert "warning" not in capsys.readouterr().err
 
 
+def test_meshes_that_lie_a_contact_past_the_training_contacts_is_warned_about():
+    dataset = renumbered(make_dataset(num_objects=2, num_deformations=3), OBJECT_IDS)
+    ranges = methods.training_range(dataset)
+    contacts = np.concatenate([s.contact for s in dataset.deformed(17)]).astype(np.float64)
+    force = dataset.deformed(17)[0].force
+    inside = contacts[:2]
+    assert methods.extrapolation_warnings(ranges, 17, inside, force) == []
+    beyond = inside.copy()
+    beyond[0, 2] = contacts[:, 2].max() + 0.2
+    [warning] = methods.extrapolation_warnings(ranges, 17, beyond, force)
+    assert warning.startswith("contact points reach 0.2 past the box of object 17's training contacts (x [")
+
+
 def test_meshes_that_lie_are_failures_in_the_api_and_the_harness(trained):
     ssd = methods.get("ssd")
     model = ssd.load(trained.run)
