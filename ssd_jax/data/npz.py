@@ -29,7 +29,7 @@ memory nor load as different data:
 - every entry is one of the layout's, none twice, packed in no more bytes
   than the file has, and the scene entries are
   exactly ``scene0`` to ``scene{num_scenes - 1}``;
-- ids and counts are 0-d integers, ``deform_id`` at least -1.
+- ids and counts are 0-d integers, ``object_id`` at least 0, ``deform_id`` at least -1.
 """
 
 from __future__ import annotations
@@ -177,12 +177,15 @@ class _Archive:
 
 def _scene(archive: _Archive, index: int, path: Path) -> Scene:
     prefix = f"scene{index}/"
+    object_id = archive.scalar(prefix + "object_id", INTEGER)
+    if object_id < 0:
+        raise DataError(f"{path}: field '{prefix}object_id' is {object_id}, expected >= 0")
     deform_id = archive.scalar(prefix + "deform_id", INTEGER)
     if deform_id < -1:
         raise DataError(f"{path}: field '{prefix}deform_id' is {deform_id}, expected -1 (nominal) or >= 0")
     try:
         return Scene(
-            object_id=archive.scalar(prefix + "object_id", INTEGER),
+            object_id=object_id,
             deform_id=None if deform_id == -1 else deform_id,
             scale=archive.scalar(prefix + "scale", REAL),
             **{field: archive.array(prefix + field, REAL) for field in ARRAY_FIELDS},

@@ -370,6 +370,11 @@ def test_deform_id_below_minus_1_is_refused_not_read_as_nominal(npz_file, tmp_pa
     assert_refused(path, r"field 'scene1/deform_id' is -5, expected -1 \(nominal\) or >= 0")
 
 
+def test_negative_object_id_names_its_scene(npz_file, tmp_path):
+    path = rewrite_npz(npz_file, tmp_path / "negative.npz", lambda e: e.update({"scene3/object_id": np.asarray(-1)}))
+    assert_refused(path, "field 'scene3/object_id' is -1, expected >= 0")
+
+
 def test_npz_entry_declaring_more_packed_bytes_than_the_file_is_refused(npz_file, tmp_path):
     path = tmp_path / "packed.npz"
     path.write_bytes(with_packed_size(npz_file.read_bytes(), "scene2/sdf.npy", 2**31 - 1))
