@@ -194,7 +194,7 @@ def batch_indices(step: int, pool: np.ndarray, config: SSDConfig) -> np.ndarray:
     return order[position * config.batch_size : (position + 1) * config.batch_size].astype(np.int32)
 
 
-def _run_record(config: SSDConfig, dataset: Dataset) -> dict:
+def run_record(config: SSDConfig, dataset: Dataset) -> dict:
     """What ``config.json`` holds: the SSD config and the facts of the training set it needs."""
     return {
         "ssd": dataclasses.asdict(config),
@@ -233,7 +233,7 @@ def train_ssd(
 
 def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: bool, progress: bool) -> Run:
     """``train_ssd``'s body, run while the directory's lock is held."""
-    record = _run_record(config, dataset)
+    record = run_record(config, dataset)
     training.check_run_dir(run_dir, record, resume=not fresh)
     num_objects = dataset.num_objects
     patches = trivial_contacts(dataset, config)
@@ -301,11 +301,16 @@ def _read_record(run_dir: Path) -> tuple[SSDConfig, int, tuple[int, ...], int]:
 
 
 def load_run(run_dir: str | Path) -> Run:
-    """The latest checkpoint of an SSD run, with its config and nominal contact patches."""
+    """The newest readable checkpoint of an SSD run, with its config and nominal contact patches.
+
+    The restore's template is abstract (shapes and dtypes from
+    ``jax.eval_shape``): no parameters are initialised only to be replaced.
+    """
     run_dir = Path(run_dir)
     config, num_objects, object_ids, epoch_scenes = _read_record(run_dir)
     steps_per_epoch, num_steps = schedule(epoch_scenes, config)
-    restored = training.restore_latest(run_dir, fresh_state(config, num_objects, num_steps))
+    template = jax.eval_shape(lambda: fresh_state(config, num_objects, num_steps))
+    restored = training.restore_latest(run_dir, template)
     if restored is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint yet")
     state, train_seconds = restored

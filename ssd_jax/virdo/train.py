@@ -281,11 +281,10 @@ def _fit_locked(train: Dataset, out_dir: Path, config: VirdoConfig, fresh: bool,
     return trained_model(params, config, summary, out_dir)
 
 
-def _restore_stage(run_dir: Path, identity: str, expected: Callable[[str], dict], params, optimizer,
-                   seed: int) -> dict:
-    """The final parameters of a stage's run: its record must have ``identity`` (the one
-    RUN_FILE names) and be ``expected(its scenes fingerprint)``, the record that RUN_FILE's config
-    gives, so that an edited RUN_FILE is refused naming the fields."""
+def _check_stage_record(run_dir: Path, identity: str, expected: Callable[[str], dict]) -> None:
+    """Refuses a stage's run unless its record has ``identity`` (the one RUN_FILE names) and is
+    ``expected(its scenes fingerprint)``, the record that RUN_FILE's config gives, so that an
+    edited RUN_FILE is refused naming the fields."""
     record = training.load_saved_config(run_dir)
     summary_path = run_dir.parent / RUN_FILE
     if record.get("identity") != identity:
@@ -301,6 +300,10 @@ def _restore_stage(run_dir: Path, identity: str, expected: Callable[[str], dict]
             f"{summary_path}: its config is not the one {run_dir} was trained with (stage record -> "
             f"{RUN_FILE}: {'; '.join(differences[:4])}); restore the file or train again"
         )
+
+
+def _restore_stage(run_dir: Path, params, optimizer, seed: int) -> dict:
+    """The final parameters of a stage's run (``params``: the template of its trained parts)."""
     template = training.create_state(params, optimizer, seed)
     restored = training.restore_latest(run_dir, template)
     if restored is None:
@@ -313,18 +316,17 @@ def load(run_dir: str | Path) -> TrainedModel:
     run_dir = Path(run_dir)
     summary, config = _read_summary(run_dir)
     num_objects = int(summary["num_objects"])
-    params = model.fresh_params(config, num_objects)
-    params.update(_restore_stage(
-        run_dir / PRETRAIN_DIR, summary["pretrain_identity"],
-        lambda scenes: pretrain_record(config, scenes, num_objects),
-        {k: params[k] for k in PRETRAIN_PARTS}, pretrain_step(config)[1], config.seed,
-    ))
+    _check_stage_record(run_dir / PRETRAIN_DIR, summary["pretrain_identity"],
+                        lambda scenes: pretrain_record(config, scenes, num_objects))
     if summary["main_identity"] is not None:
-        params.update(_restore_stage(
-            run_dir / MAIN_DIR, summary["main_identity"],
-            lambda scenes: main_record(config, summary["pretrain_identity"], scenes),
-            {k: params[k] for k in MAIN_PARTS}, main_step(config)[1], config.seed + 1,
-        ))
+        _check_stage_record(run_dir / MAIN_DIR, summary["main_identity"],
+                            lambda scenes: main_record(config, summary["pretrain_identity"], scenes))
+    params = model.fresh_params(config, num_objects)
+    params.update(_restore_stage(run_dir / PRETRAIN_DIR, {k: params[k] for k in PRETRAIN_PARTS},
+                                 pretrain_step(config)[1], config.seed))
+    if summary["main_identity"] is not None:
+        params.update(_restore_stage(run_dir / MAIN_DIR, {k: params[k] for k in MAIN_PARTS},
+                                     main_step(config)[1], config.seed + 1))
     return trained_model(params, config, summary, run_dir)
 
 
