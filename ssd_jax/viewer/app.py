@@ -42,7 +42,8 @@ from ssd_jax.viewer.session import Comparison, Session, SSDRenderer, first_hit, 
 TIMING_WINDOW = 20  # updates in the median shown
 CLICK_SAMPLES = 20_000  # surface samples of the mesh a click's patch is taken from
 COMPARISON_SPACING = 1.0  # normalised units between the shapes, along -y
-LABEL_OFFSET = (0.0, 0.35, -1.15)  # a shape's label, from its origin: above the end at -z
+LABEL_OFFSET = (0.0, 0.35, 0.0)  # a shape's label, from its origin: above its middle
+SEE_THROUGH = 0.6  # opacity of SSD's mesh while the ground-truth points (inside it) are shown
 BACKGROUND_QUIET_SECONDS = 0.15  # pause in the changes before the Chamfer and comparisons start
 ARROW_LENGTH = 0.4  # normalised length of the arrow of the largest training force
 SSD_COLOUR, PATCH_COLOUR, TRUTH_COLOUR, COMPARE_COLOUR = (90, 160, 230), (230, 40, 40), (40, 170, 80), (230, 160, 60)
@@ -101,7 +102,16 @@ class _LatestWorker:
         self._pending: object | None = None
         self._submitted = 0  # submissions so far
         self._busy = False
-        threading.Thread(target=self._loop, daemon=True, name="viewer-background").start()
+        self._closed = False
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="viewer-background")
+        self._thread.start()
+
+    def close(self, timeout: float) -> None:
+        """Drops what is pending and ends the thread, waiting up to ``timeout`` for running work."""
+        with self._condition:
+            self._closed, self._pending = True, None
+            self._condition.notify_all()
+        self._thread.join(timeout)
 
     def submit(self, item: object) -> None:
         with self._condition:
@@ -119,19 +129,21 @@ class _LatestWorker:
         with self._condition:
             return self._condition.wait_for(lambda: self._pending is None and not self._busy, timeout)
 
-    def _next_item(self) -> object:
+    def _next_item(self) -> object | None:
+        """The latest item once submissions pause, or None when closed."""
         with self._condition:
-            self._condition.wait_for(lambda: self._pending is not None)
+            self._condition.wait_for(lambda: self._pending is not None or self._closed)
             seen = None
-            while seen != self._submitted:  # wait out a burst of submissions
+            while seen != self._submitted and not self._closed:  # wait out a burst of submissions
                 seen = self._submitted
                 self._condition.wait(self._quiet_seconds)
+            if self._closed:
+                return None
             item, self._pending, self._busy = self._pending, None, True
             return item
 
     def _loop(self) -> None:
-        while True:
-            item = self._next_item()
+        while (item := self._next_item()) is not None:
             try:
                 self._work(item)
             finally:
@@ -288,7 +300,7 @@ class Viewer:
 
     def _on_truth(self, _event) -> None:
         with self._lock:
-            self.truth.visible = self.truth_checkbox.value and self.state.reference is not None
+            self._show_truth(self.truth_checkbox.value and self.state.reference is not None)
 
     def _on_save(self, _event) -> None:
         with self._lock:
@@ -337,6 +349,7 @@ class Viewer:
             self.patch.points = state.contact
             self._show_reference(state.reference)
         self.arrow.points = self._arrow_points(state)
+        self.server.flush()  # send now, not at the end of the message window
         seconds = time.perf_counter() - start
         self.update_seconds.append(seconds)
         self.updates += 1
@@ -350,11 +363,21 @@ class Viewer:
     def _show_reference(self, scene: Scene | None) -> None:
         if scene is not None:
             self.truth.points = scene.surface
-        self.truth.visible = self.truth_checkbox.value and scene is not None
+        self._show_truth(self.truth_checkbox.value and scene is not None)
+
+    def _show_truth(self, visible: bool) -> None:
+        """Shows or hides the ground-truth points, SSD's mesh see-through while they show."""
+        self.truth.visible = visible
+        self.mesh.opacity = SEE_THROUGH if visible else None
 
     def wait_idle(self, timeout: float = 60.0) -> bool:
         """Blocks until the background work of the latest change is done; False on timeout."""
         return self._background.wait_idle(timeout)
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Ends the background thread (waiting up to ``timeout`` for running work), then the server."""
+        self._background.close(timeout)
+        self.server.stop()
 
     # --- background: Chamfer and comparisons ----------------------------------------------------------
 

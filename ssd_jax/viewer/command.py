@@ -60,4 +60,4 @@ def command_view(args: argparse.Namespace) -> None:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
-        viewer.server.stop()
+        viewer.stop()

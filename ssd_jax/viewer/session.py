@@ -1,7 +1,7 @@
 """What the viewer shows, without any GUI: the SSD run, its dataset, the training force range, patches, renders.
 
     session = load_session("runs/ssd", data=None, compare=["runs/virdo"])
-    renderer = SSDRenderer(session.model)
+    renderer = SSDRenderer(session.model)                          # compiles its one call
     vertices = renderer.vertices(object_id, contact, force)       # (V, 3), the fast path
     contact = patch_at(samples, hit, session.patch_radius[object_id], session.patch_size[object_id])
 
@@ -125,9 +125,11 @@ def first_hit(mesh: trimesh.Trimesh, origin: Sequence[float], direction: Sequenc
 class SSDRenderer:
     """SSD's shapes of one run, one at a time: the template and parameters stay on the device.
 
-    ``vertices`` computes what ``ssd.render`` does (same contact subsampling and
-    padding, same jitted ``render_vertices``) without building a mesh, so a
-    slider move costs one compiled call.
+    ``vertices`` computes what ``ssd.render`` does (the same contact
+    subsampling and jitted ``render_vertices``) without building a mesh. Every
+    contact set is padded to one size (the masked pools ignore the padding),
+    so a single compiled call, made once at construction, serves every
+    change: a click never waits for a compile.
     """
 
     def __init__(self, model: methods.TrainedModel):
@@ -135,13 +137,16 @@ class SSDRenderer:
         self._params = model.params
         self._template_vertices = jnp.asarray(self.template.vertices, jnp.float32)
         self._max_contact_points = model.config.max_contact_points
+        self._pad_size = 1 << int(np.ceil(np.log2(self._max_contact_points)))
         self._padded: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (contact, padded, mask)
+        warm_up = nominal_contact(model.extras["trivial_contacts"], min(model.extras["trained_objects"]))
+        self.vertices(min(model.extras["trained_objects"]), warm_up, np.zeros(3, np.float32))
 
     def _pad(self, contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(1, C', 3) padded contact and (1, C') mask, kept while the same contact array comes back."""
+        """(1, P, 3) padded contact and (1, P) mask, kept while the same contact array comes back."""
         if self._padded is None or self._padded[0] is not contact:
             subsampled = subsample_contact(np.asarray(contact, np.float32), self._max_contact_points)
-            padded, mask = pad_contacts([subsampled])
+            padded, mask = pad_contacts([subsampled], self._pad_size)
             self._padded = (contact, padded, mask)
         return self._padded[1], self._padded[2]
 
