@@ -321,6 +321,10 @@ class _TensorFileReader:
                 storage_type, key, numel = self._storage_pid(pid, 5)
                 if key not in storages:
                     info, stream = self._record(archive, f"{prefix}data/{key}")
+                    unpacked = sum(len(s.data) for s in storages.values()) + info.file_size
+                    if unpacked > self._max_weight:
+                        raise DataError(f"{self._path}: storage records unpack to more than {self._max_weight} "
+                                        f"bytes, the limit for this file")
                     if info.file_size != numel * storage_type.dtype.itemsize:
                         raise DataError(
                             f"{self._path}: zip record '{info.filename}' holds {info.file_size} bytes, "

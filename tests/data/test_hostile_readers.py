@@ -250,6 +250,21 @@ def test_torch_save_zip_record_declaring_more_packed_bytes_than_the_file_is_refu
     assert_refused(path, f"zip record 'source/data/1' declares {2**31 - 1} bytes, more than the file's")
 
 
+def test_torch_save_zip_of_small_records_unpacking_to_many_storages_is_refused(tmp_path):
+    source = tmp_path / "source.pkl"
+    rng = np.random.default_rng(0)
+    padding = torch.from_numpy(rng.normal(size=2**16))  # 512 KiB that do not compress
+    zeros = [torch.zeros(2**16, dtype=torch.float64) for _ in range(64)]  # 512 KiB each, a few hundred packed
+    torch.save({"train": {0: {"nominal": valid_scene()}}, "padding": padding, "zeros": zeros}, source)
+    path = tmp_path / "many_records.pkl"
+    with zipfile.ZipFile(source) as original, zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as packed:
+        for info in original.infolist():
+            packed.writestr(info.filename, original.read(info))
+    limit = virdo_pickle.MAX_EXPANSION * path.stat().st_size + virdo_pickle.EXPANSION_ALLOWANCE
+    assert 64 * 2**19 > limit
+    assert_refused(path, f"storage records unpack to more than {limit} bytes")
+
+
 # npz (case 7)
 
 
