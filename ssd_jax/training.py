@@ -237,7 +237,7 @@ def load_saved_config(run_dir: str | Path) -> dict:
 
 # ---------------------------------------------------------------- the run directory's lock
 
-_held_locks: dict[str, list] = {}  # resolved lock path -> [holding thread id, depth]
+_held_locks: dict[str, int] = {}  # resolved lock path -> id of the thread of this process holding it
 _held_locks_guard = threading.Lock()
 
 
@@ -255,15 +255,9 @@ def run_dir_lock(run_dir: str | Path) -> Iterator[Path]:
     lock_path = run_dir / LOCK_FILE
     key, thread = str(lock_path.resolve()), threading.get_ident()
     with _held_locks_guard:
-        held = _held_locks.get(key)
-        if held is not None and held[0] == thread:
-            held[1] += 1
-    if held is not None and held[0] == thread:
-        try:
-            yield lock_path
-        finally:
-            with _held_locks_guard:
-                held[1] -= 1
+        reentered = _held_locks.get(key) == thread
+    if reentered:  # the outer block holds it and releases it
+        yield lock_path
         return
     stream = lock_path.open("a+")
     try:
@@ -282,7 +276,7 @@ def run_dir_lock(run_dir: str | Path) -> Iterator[Path]:
         stream.write(f"pid {os.getpid()} on {socket.gethostname()}, since {_now()}\n")
         stream.flush()
         with _held_locks_guard:
-            _held_locks[key] = [thread, 1]
+            _held_locks[key] = thread
         yield lock_path
     finally:
         with _held_locks_guard:
