@@ -81,6 +81,7 @@ def state_after(config, dataset, steps: int) -> training.TrainState:
 
 
 def assert_same_tree(a, b) -> None:
+    """Two pytrees with bitwise-equal leaves."""
     leaves_a, leaves_b = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
     assert len(leaves_a) == len(leaves_b)
     for x, y in zip(leaves_a, leaves_b):
@@ -137,6 +138,16 @@ def test_case2_a_recorded_run_is_reused_only_for_the_same_config_and_data(ssd_ru
     with pytest.raises(training.RunMismatchError, match=r"data: .* -> .*num_scenes: 9 -> 6"):
         ssd.fit(splits.make("highest", dataset, num_withheld=1).train, ssd_copy, preset="smoke", progress=False)
     assert tree_bytes(ssd_copy) == before  # the nominal patches of the recorded seed are kept too
+
+
+def test_case2_fresh_discards_the_refused_run_and_trains_anew(ssd_run, ssd_copy):
+    dataset, _, state = ssd_run
+    (ssd_copy / training.CONFIG_FILE).unlink()
+    reseeded = dataclasses.replace(SMOKE, seed=1)
+    retrained = ssd_run_like(dataset, ssd_copy, reseeded, resume=False)
+    assert int(retrained.step) == int(state.step)
+    assert_same_tree(retrained.params, state_after(reseeded, dataset, int(state.step)).params)
+    assert json.loads((ssd_copy / training.CONFIG_FILE).read_text())["ssd"]["seed"] == 1
 
 
 # ---------------------------------------------------------------- case 3
@@ -335,6 +346,7 @@ def test_case8_run_killed_before_its_first_checkpoint_keeps_no_stale_log_lines(t
 
 
 def edit_config(run_dir: Path, **fields) -> None:
+    """Changes fields of the SSD section of the run's config.json, as a user with an editor would."""
     path = run_dir / training.CONFIG_FILE
     record = json.loads(path.read_text())
     record["ssd"].update(fields)
@@ -391,13 +403,3 @@ def test_case8_the_lookup_refuses_to_overwrite_another_methods_run(ssd_copy):
     with pytest.raises(training.RunMismatchError, match=rf"{ssd_copy} holds a trained run \(checkpoints\)"):
         nearest.fit(make_dataset(3, 2), ssd_copy, preset="smoke")
     assert tree_bytes(ssd_copy) == before
-
-
-def test_case2_fresh_discards_the_refused_run_and_trains_anew(ssd_run, ssd_copy):
-    dataset, _, state = ssd_run
-    (ssd_copy / training.CONFIG_FILE).unlink()
-    reseeded = dataclasses.replace(SMOKE, seed=1)
-    retrained = ssd_run_like(dataset, ssd_copy, reseeded, resume=False)
-    assert int(retrained.step) == int(state.step)
-    assert_same_tree(retrained.params, state_after(reseeded, dataset, int(state.step)).params)
-    assert json.loads((ssd_copy / training.CONFIG_FILE).read_text())["ssd"]["seed"] == 1
