@@ -19,7 +19,7 @@ from ssd_jax.data import load, splits
 from ssd_jax.io import write_json
 from ssd_jax.sim import default_dataset_path
 from ssd_jax.ssd import configs
-from ssd_jax.viewer.app import SEE_THROUGH, serve
+from ssd_jax.viewer.app import SEE_THROUGH, TRUTH_POINTS_SHOWN, evenly_spaced, serve
 from ssd_jax.viewer.session import first_hit, load_session, patch_at, training_force_range
 
 SPLIT, SPLIT_OPTIONS = "highest", {"num_withheld": 1}
@@ -99,9 +99,14 @@ def test_moving_a_slider_renders_ssds_shape(viewer, runs):
     assert f"update #{viewer.updates}" in viewer.timing_text.content and " ms" in viewer.timing_text.content
 
 
-def test_choosing_an_object_shows_its_nominal_shape(viewer):
+def test_an_object_opens_on_its_first_deformed_scene_and_nominal_is_a_choice(viewer):
     viewer.object_dropdown.value = next(k for k, v in viewer.object_options.items() if v == 0)
-    assert viewer.scene_dropdown.value == "nominal" and all(s.value == 0.0 for s in viewer.force_sliders)
+    first = viewer.session.dataset.deformed(0)[0]
+    assert viewer.scene_dropdown.value.startswith(f"deformation {first.deform_id} ")
+    np.testing.assert_allclose(viewer.state.force, first.force)
+    np.testing.assert_allclose(viewer.mesh.vertices, ssd_vertices(viewer, 0, first.contact, first.force), atol=1e-5)
+    viewer.scene_dropdown.value = "nominal"
+    assert all(s.value == 0.0 for s in viewer.force_sliders)
     np.testing.assert_allclose(viewer.mesh.vertices, ssd_vertices(viewer, 0, None, np.zeros(3)), atol=1e-5)
 
 
@@ -131,6 +136,7 @@ def test_ground_truth_toggle_and_chamfer_of_the_reference_scene(viewer, runs):
     assert not viewer.session.force_range.contains(scene.force)  # a withheld force: beyond the sliders
     np.testing.assert_allclose(viewer.state.force, scene.force)
     assert "outside the training range" in viewer.force_text.content
+    assert len(scene.surface) <= TRUTH_POINTS_SHOWN  # the tiny data's cloud is drawn whole
     np.testing.assert_allclose(viewer.truth.points, scene.surface)
     assert viewer.truth.visible
     expected = scoring.chamfer_x1e3(methods.get("ssd").render(viewer.session.model, 0, scene.contact, scene.force),
@@ -174,6 +180,12 @@ def test_patch_at_takes_the_samples_within_the_radius():
     np.testing.assert_array_equal(patch_at(samples, np.zeros(3), 0.2, 10), samples[[0, 1, 4]])
     assert len(patch_at(samples, np.zeros(3), 0.2, 2)) == 2
     np.testing.assert_array_equal(patch_at(samples, np.array([5.0, 0, 0]), 0.2, 10), samples[[1, 2, 3]])
+
+
+def test_evenly_spaced_keeps_the_ends_and_the_order():
+    points = np.arange(30, dtype=np.float32).reshape(10, 3)
+    np.testing.assert_array_equal(evenly_spaced(points, 4), points[[0, 3, 6, 9]])
+    assert evenly_spaced(points, 20) is points
 
 
 def test_first_hit_is_the_nearest_crossing_of_the_ray():

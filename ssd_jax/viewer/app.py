@@ -6,13 +6,14 @@ training range (shown beside them); the ground-truth toggle; the time per
 update; the Chamfer x 1e3 against the reference scene; one line and a
 progress bar per comparison run; a PLY path and Save. Scene: SSD's mesh
 (click it to press there: the patch is drawn in red, the force as an arrow
-ending on it), the reference scene's surface points (green), and each
-comparison run's shape below SSD's, labelled.
+ending on it), the reference scene's surface points (green, at most
+TRUTH_POINTS_SHOWN of them; the mesh turns see-through while they show),
+and each comparison run's shape below SSD's, labelled.
 
 A change re-renders SSD's mesh at once (``SSDRenderer``: one compiled call)
 and pushes its vertices to every open page; the Chamfer and the comparison
 shapes (VIRDO's marching cubes take seconds) are computed by a background
-thread that always takes the latest state.
+thread once the changes pause, always for the latest state.
 
     viewer = Viewer(session, viser.ViserServer(port=8080))
     viewer.force_sliders[1].value = 2.0     # fires on_update: re-renders
@@ -44,6 +45,7 @@ CLICK_SAMPLES = 20_000  # surface samples of the mesh a click's patch is taken f
 COMPARISON_SPACING = 1.0  # normalised units between the shapes, along -y
 LABEL_OFFSET = (0.0, 0.35, 0.0)  # a shape's label, from its origin: above its middle
 SEE_THROUGH = 0.6  # opacity of SSD's mesh while the ground-truth points (inside it) are shown
+TRUTH_POINTS_SHOWN = 5_000  # most ground-truth points drawn (the Chamfer uses them all)
 BACKGROUND_QUIET_SECONDS = 0.15  # pause in the changes before the Chamfer and comparisons start
 ARROW_LENGTH = 0.4  # normalised length of the arrow of the largest training force
 SSD_COLOUR, PATCH_COLOUR, TRUTH_COLOUR, COMPARE_COLOUR = (90, 160, 230), (230, 40, 40), (40, 170, 80), (230, 160, 60)
@@ -67,6 +69,18 @@ def scene_option(scene: Scene, test_keys: frozenset) -> str:
         return "nominal"
     role = " (test)" if scene.key in test_keys else " (train)" if test_keys else ""
     return f"deformation {scene.deform_id}{role}, |F| {np.linalg.norm(scene.force):.2f} N"
+
+
+def evenly_spaced(points: np.ndarray, count: int) -> np.ndarray:
+    """At most ``count`` rows of ``points`` (N, 3), evenly spaced in their order."""
+    if len(points) <= count:
+        return points
+    return points[np.linspace(0, len(points) - 1, count).round().astype(int)]
+
+
+def initial_scene(scenes: tuple[Scene, ...]) -> Scene:
+    """The scene shown first: the object's first deformed scene, else its first."""
+    return next((s for s in scenes if not s.is_nominal), scenes[0])
 
 
 def format_force(force: np.ndarray) -> str:
@@ -166,11 +180,11 @@ class Viewer:
         self.chamfer: dict[str, float | None] = {}  # "ssd" and each comparison's method -> Chamfer x 1e3
         self.vertices: np.ndarray | None = None  # (V, 3) SSD's shown vertices
         first = session.objects[0]
-        self.state = self._scene_state(first, session.scenes_of(first)[0])
+        self.state = self._scene_state(first, initial_scene(session.scenes_of(first)))
         self._build_scene()
         self._build_gui()
         self._background = _LatestWorker(self._background_work, BACKGROUND_QUIET_SECONDS)
-        self._refresh()
+        self._refresh(contact_changed=True)
 
     # --- construction -------------------------------------------------------------------------------
 
@@ -191,7 +205,7 @@ class Viewer:
         self.arrow = scene.add_arrows("/force", self._arrow_points(self.state), PATCH_COLOUR,
                                       shaft_radius=0.01, head_radius=0.03, head_length=0.06)
         self.truth = scene.add_point_cloud("/ground_truth", np.zeros((1, 3), np.float32), TRUTH_COLOUR,
-                                           point_size=0.012, precision="float32")
+                                           point_size=0.005, precision="float32")
         self.compare_nodes: dict[int, viser.SceneNodeHandle] = {}
         for index, comparison in enumerate(self.session.comparisons):
             scene.add_label(f"/compare_label_{index}", comparison.method,
@@ -205,7 +219,8 @@ class Viewer:
         self.object_options = {f"{i}: {session.object_names[i]}": i for i in session.objects}
         self.object_dropdown = gui.add_dropdown("Object", tuple(self.object_options))
         self.object_dropdown.on_update(self._on_object)
-        self.scene_dropdown = gui.add_dropdown("Scene", self._scene_options(self.state.object_id))
+        self.scene_dropdown = gui.add_dropdown("Scene", self._scene_options(self.state.object_id),
+                                               initial_value=scene_option(self.state.reference, session.test_keys))
         self.scene_dropdown.on_update(self._on_scene)
         limits = session.force_range
         self.force_sliders = []
@@ -253,7 +268,7 @@ class Viewer:
                 return
             object_id = self.object_options[self.object_dropdown.value]
             self._sync(lambda: setattr(self.scene_dropdown, "options", self._scene_options(object_id)))
-            self._apply_scene(object_id, self.session.scenes_of(object_id)[0])
+            self._apply_scene(object_id, initial_scene(self.session.scenes_of(object_id)))
 
     def _on_scene(self, _event) -> None:
         with self._lock:
@@ -362,7 +377,7 @@ class Viewer:
 
     def _show_reference(self, scene: Scene | None) -> None:
         if scene is not None:
-            self.truth.points = scene.surface
+            self.truth.points = evenly_spaced(scene.surface, TRUTH_POINTS_SHOWN)
         self._show_truth(self.truth_checkbox.value and scene is not None)
 
     def _show_truth(self, visible: bool) -> None:
