@@ -95,20 +95,24 @@ def test_moving_the_force_slider_bends_the_blade_on_the_page(viewer, tmp_path):
             assert foreground(before).mean() > 0.005, "no blade on the page"
 
             slider = page.get_by_role("slider").nth(1)  # fy
-            assert float(slider.get_attribute("aria-valuemax")) == pytest.approx(viewer.force_sliders[1].max)
+            fy = viewer.force_sliders[1]
+            assert float(slider.get_attribute("aria-valuemax")) == pytest.approx(fy.max)
+            upwards = fy.value < (fy.min + fy.max) / 2  # towards the farther end of the range
+            step_key, end_key, end = ("ArrowRight", "End", fy.max) if upwards else ("ArrowLeft", "Home", fy.min)
             slider.focus()
             round_trips = []
             for _ in range(STEP_PRESSES):
                 expected = viewer.updates + 1
                 start = time.perf_counter()
-                page.keyboard.press("ArrowRight")
+                page.keyboard.press(step_key)
                 wait_for_update(page, expected)
                 round_trips.append(time.perf_counter() - start)
-            page.keyboard.press("End")
+            page.keyboard.press(end_key)
             page.wait_for_function("v => document.activeElement.getAttribute('aria-valuenow') == v",
-                                   arg=slider.get_attribute("aria-valuemax"), timeout=TIMEOUT_MS)
+                                   arg=slider.get_attribute("aria-valuemax" if upwards else "aria-valuemin"),
+                                   timeout=TIMEOUT_MS)
             assert viewer.wait_idle()
-            assert viewer.state.force[1] == pytest.approx(viewer.force_sliders[1].max)
+            assert viewer.state.force[1] == pytest.approx(end)
             wait_for_update(page, viewer.updates)
             after = settled_view(page)
             page.screenshot(path=tmp_path / "viewer.png")
