@@ -14,6 +14,10 @@ exports
     render(model, object_id, contact, force) -> mesh | ReconstructionFailure
                                                 one shape; contact (C, 3) or None (the
                                                 object's nominal contact), force (3,)
+    estimate(model, object_id, force, observed) -> mesh | SurfacePoints | ReconstructionFailure
+                                                state estimation: the whole shape from observed
+                                                surface points (N, 3) and the measured force,
+                                                the contact unknown
 
 A scene the method cannot reconstruct yields a ``ReconstructionFailure``
 with the reason, so that the harness counts it instead of dropping it; a
@@ -45,7 +49,7 @@ REGISTRY = {
     "virdo": "ssd_jax.virdo",
     "nearest": "ssd_jax.nearest",
 }
-EXPORTS = ("PRESETS", "fit", "load", "reconstruct", "render")
+EXPORTS = ("PRESETS", "fit", "load", "reconstruct", "render", "estimate")
 FRAME_HALF_WIDTH = 1.0  # the data's normalised frame is [-FRAME_HALF_WIDTH, FRAME_HALF_WIDTH]^3
 CONTACT_MARGIN = 0.05  # normalised units a contact may reach past the box of the training contacts
 

@@ -20,6 +20,9 @@ an exact ray cast on a torus (tests/data/test_partial.py) it keeps about 96 %
 of the points nothing hides and about 0.1 % of those hidden behind the
 surface. Gaussian noise of ``noise_std`` may be added after visibility.
 Everything is deterministic given (seed, object id, deform id).
+
+``checked_observation(force, observed)`` is the check every method's
+``estimate`` makes of its input.
 """
 
 from __future__ import annotations
@@ -94,3 +97,17 @@ def observe(scene: Scene, level: str, seed: int = 0, noise_std: float = 0.0) -> 
     if noise_std > 0:
         points = points + rng.normal(0.0, noise_std, points.shape)
     return points.astype(np.float32)
+
+
+def checked_observation(force, observed) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) force and (N, 3) observed points as float32; ValueError naming what is wrong."""
+    force = np.asarray(force, np.float32)
+    observed = np.asarray(observed, np.float32)
+    if force.shape != (3,) or not np.all(np.isfinite(force)):
+        raise ValueError(f"the measured force must be 3 finite numbers, got {force.tolist()!r}")
+    if observed.ndim != 2 or observed.shape[1] != 3 or len(observed) == 0:
+        raise ValueError(f"observed points must be a non-empty (N, 3) array, got shape {observed.shape}")
+    if not np.all(np.isfinite(observed)):
+        bad = int(np.sum(~np.all(np.isfinite(observed), axis=1)))
+        raise ValueError(f"observed points: {bad} of {len(observed)} have a non-finite coordinate")
+    return force, observed

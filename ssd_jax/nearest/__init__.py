@@ -9,7 +9,7 @@ table: a method that truly learns the deformation must beat it.
 
 Modules: ``config`` (what is kept), ``model`` (the features), ``loss`` (the
 lookup's distance), ``train`` (the library on disk), ``reconstruct`` (the
-lookup).
+lookup), ``estimate`` (the library surface that best fits a partial point cloud).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from ssd_jax.data import Dataset
 from ssd_jax.methods import TrainedModel
 from ssd_jax.nearest import config as configs
 from ssd_jax.nearest.config import NearestConfig
+from ssd_jax.nearest.estimate import estimate
 from ssd_jax.nearest.reconstruct import reconstruct, render
 from ssd_jax.nearest.train import fit_library, load_run
 
@@ -39,4 +40,4 @@ def load(run_dir: str | Path) -> TrainedModel:
     return load_run(run_dir)
 
 
-__all__ = ["PRESETS", "NearestConfig", "configs", "fit", "load", "reconstruct", "render"]
+__all__ = ["PRESETS", "NearestConfig", "configs", "estimate", "fit", "load", "reconstruct", "render"]

@@ -4,10 +4,11 @@
     model = load(out_dir)                                 # a trained run, without its data
     meshes = reconstruct(model, test.scenes)              # one watertight mesh per scene
     mesh = render(model, object_id, contact, force)
+    mesh = estimate(model, object_id, force, observed)   # contact unknown: from observed points
 
 Modules: ``config`` (SSDConfig and presets), ``model`` (the networks),
 ``loss`` (the objective), ``train`` (the run on disk), ``reconstruct`` (the
-template and its rendering).
+template and its rendering), ``estimate`` (the shape from a partial point cloud).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from ssd_jax.data import Dataset
 from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as configs
 from ssd_jax.ssd.config import SSDConfig
+from ssd_jax.ssd.estimate import estimate
 from ssd_jax.ssd.reconstruct import reconstruct, render
 from ssd_jax.ssd.train import load_run, train_ssd, trained_model
 
@@ -46,4 +48,4 @@ def load(run_dir: str | Path) -> TrainedModel:
     return trained_model(load_run(run_dir))
 
 
-__all__ = ["PRESETS", "SSDConfig", "configs", "fit", "load", "reconstruct", "render"]
+__all__ = ["PRESETS", "SSDConfig", "configs", "estimate", "fit", "load", "reconstruct", "render"]

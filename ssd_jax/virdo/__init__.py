@@ -9,7 +9,8 @@ Modules: ``config`` (VirdoConfig: a config per stage and for rendering, the
 presets paper / cpu / smoke), ``model`` (hyper-networks, force encoder,
 parameter counts), ``data`` (padded scenes, per-step batches), ``loss``
 (VIRDO's loss terms), ``train`` (the two stages and the run on disk),
-``reconstruct`` (marching cubes over [-1, 1]^3, meshes of scenes).
+``reconstruct`` (marching cubes over [-1, 1]^3, meshes of scenes), ``estimate`` (VIRDO's inference:
+the shape from a partial point cloud).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from ssd_jax.methods import TrainedModel
 from ssd_jax.virdo import config as configs
 from ssd_jax.virdo import train as _train
 from ssd_jax.virdo.config import VirdoConfig
+from ssd_jax.virdo.estimate import estimate
 from ssd_jax.virdo.reconstruct import reconstruct, render
 
 PRESETS = tuple(configs.PRESETS)
@@ -50,4 +52,4 @@ def load(run_dir: str | Path) -> TrainedModel:
     return _train.load(run_dir)
 
 
-__all__ = ["PRESETS", "VirdoConfig", "configs", "fit", "load", "reconstruct", "render"]
+__all__ = ["PRESETS", "VirdoConfig", "configs", "estimate", "fit", "load", "reconstruct", "render"]

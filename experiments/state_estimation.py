@@ -1,0 +1,243 @@
+"""State estimation: each method's whole shape from a partial point cloud and the measured force.
+
+    python -m experiments.state_estimation [--split random] [--visibility all] [--noise 0]
+        [--method ssd|virdo|nearest|all] [--preset cpu] [--data PATH] [--out DIR] [--seed 0]
+
+Each method is trained on the split's training scenes (or its run in
+``DIR/runs/<method>`` reused, as every experiment does). For every test
+scene and visibility level (``ssd_jax.data.partial``: full, camera,
+occluded) the scene's surface is observed from its camera (seeded by
+``--seed``, with ``--noise`` Gaussian noise), and the method's ``estimate``
+gets only the object id, the measured force and those points: never the
+contact. The estimate is scored like a reconstruction, against the scene's
+*whole* ground-truth surface (CD x 1e3, F-score, normal consistency), and
+timed from the call to the finished mesh.
+
+Writes to ``DIR`` (default ``results/state_estimation/<split>``):
+metrics.json (the harness's schema: one entry per method, ``per_scene`` rows
+carrying their ``visibility``, a summary per level under ``visibility`` with
+the median and mean seconds per estimate), table.md and figures/ (observed
+points, estimate and ground truth of a few scenes per level; drawn with the
+methods of this invocation). The folder follows the harness's rules
+(``experiments.common``): locked while written, no file it did not write
+replaced, another run's results replaced only with ``--fresh``, and the
+entries of methods not rerun kept (``--method virdo`` after ``--method ssd``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+from experiments import common, force_gen, paper_numbers  # noqa: E402
+from experiments.figures import METHOD_ORDER  # noqa: E402
+from ssd_jax import methods, scoring, sim, training  # noqa: E402
+from ssd_jax.data import Scene, partial  # noqa: E402
+from ssd_jax.io import markdown_table, write_json, write_text  # noqa: E402
+from ssd_jax.methods import ReconstructionFailure, SurfacePoints  # noqa: E402
+
+EXPERIMENT = "state_estimation"
+SPLITS = paper_numbers.TABLE_II_SPLITS
+FIGURE_POINTS = 4000  # points of each cloud drawn in a figure
+
+
+def observations(scenes: Sequence[Scene], level: str, seed: int, noise: float) -> list[np.ndarray]:
+    """Each scene's observed points at ``level`` (``ssd_jax.data.partial.observe``)."""
+    return [partial.observe(scene, level, seed=seed, noise_std=noise) for scene in scenes]
+
+
+def timed_estimates(module, model, scenes: Sequence[Scene], observed: Sequence[np.ndarray],
+                    progress: bool, label: str) -> tuple[list, list[float]]:
+    """(one estimate per scene, seconds per estimate, mesh included); the first call compiles, so
+    it runs once untimed before the clock starts."""
+    if scenes:
+        module.estimate(model, scenes[0].object_id, scenes[0].force, observed[0])
+    results, seconds = [], []
+    for scene, points in tqdm(list(zip(scenes, observed)), desc=label, unit="scene", disable=not progress):
+        start = time.perf_counter()
+        results.append(module.estimate(model, scene.object_id, scene.force, points))
+        seconds.append(time.perf_counter() - start)
+    return results, seconds
+
+
+def level_entry(per_scene: list[dict], failures: list[dict], seconds: list[float]) -> dict:
+    """One visibility level's summary: the scoring summary plus the seconds per estimate."""
+    return {**scoring.summary(per_scene, failures),
+            "seconds_median": statistics.median(seconds) if seconds else None,
+            "seconds_mean": statistics.fmean(seconds) if seconds else None}
+
+
+def run_method(name: str, split, levels: Sequence[str], observed: dict, settings: common.Settings,
+               out_dir: Path) -> tuple[dict, dict]:
+    """(metrics entry, {level: estimates}) of one method over every level."""
+    module = methods.get(name)
+    run_dir = out_dir / "runs" / name
+    model, _ = common.fit_method(module, split, settings, run_dir)
+    scenes = list(split.test.scenes)
+    per_scene, failures, by_level, estimates = [], [], {}, {}
+    for level in levels:
+        results, seconds = timed_estimates(module, model, scenes, observed[level], settings.progress,
+                                           f"estimate {name} ({level})")
+        scored, failed = scoring.score_all(results, scenes, settings.preset.eval_points, scoring.EVAL_SEED)
+        timing = {scene.key: s for scene, s in zip(scenes, seconds)}
+        for entry in scored + failed:
+            entry.update(visibility=level, seconds=timing[(entry["object_id"], entry["deform_id"])])
+        per_scene += scored
+        failures += failed
+        by_level[level] = level_entry(scored, failed, seconds)
+        estimates[level] = results
+    entry = {
+        **scoring.summary(per_scene, failures),
+        "visibility": by_level,
+        "per_scene": per_scene,
+        "failures": failures,
+        "num_test_scenes": len(scenes),
+        "params": int(model.num_params),
+        "train_seconds": float(model.train_seconds),
+        "epochs": int(model.epochs),
+        "preset": settings.preset.name,
+        "run_dir": str(run_dir.relative_to(out_dir)),
+    }
+    return entry, estimates
+
+
+def _cloud(result) -> np.ndarray | None:
+    """Points of an estimate to draw: a mesh's vertices, a point set's points; None for a failure."""
+    if isinstance(result, ReconstructionFailure):
+        return None
+    points = result.points if isinstance(result, SurfacePoints) else result.vertices
+    return np.asarray(points)
+
+
+def _subsample(points: np.ndarray, count: int = FIGURE_POINTS) -> np.ndarray:
+    return points if len(points) <= count else points[np.linspace(0, len(points) - 1, count).astype(int)]
+
+
+def write_figure(path: Path, scene: Scene, level: str, observed: np.ndarray, estimates: dict,
+                 metrics: dict) -> Path:
+    """One scene at one level: a row per method, its estimate (blue) over the ground truth (grey) with
+    the observed points (black), in the x-z and y-z views."""
+    names = [n for n in METHOD_ORDER if n in estimates] + [n for n in estimates if n not in METHOD_ORDER]
+    figure, axes = plt.subplots(len(names), 2, figsize=(9, 1.9 * len(names)), squeeze=False)
+    truth, seen = _subsample(scene.surface), _subsample(observed)
+    for row, name in enumerate(names):
+        cloud = _cloud(estimates[name])
+        entry = next((e for e in metrics[name]["per_scene"]
+                      if e["visibility"] == level and (e["object_id"], e["deform_id"]) == scene.key), None)
+        title = paper_numbers.METHOD_NAMES.get(name, name)
+        title += f": CD x 1e3 {entry['cd']:.3f}" if entry else ": failed"
+        for column, (horizontal, vertical, label) in enumerate(((2, 0, "x-z"), (2, 1, "y-z"))):
+            ax = axes[row, column]
+            ax.scatter(truth[:, horizontal], truth[:, vertical], s=0.3, c="0.75", linewidths=0)
+            if cloud is not None:
+                shown = _subsample(cloud)
+                ax.scatter(shown[:, horizontal], shown[:, vertical], s=0.3, c="tab:blue", linewidths=0)
+            ax.scatter(seen[:, horizontal], seen[:, vertical], s=0.3, c="black", linewidths=0)
+            ax.set_title(f"{title} ({label})", fontsize=8)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.tick_params(labelsize=6)
+    figure.suptitle(f"{common.scene_name(*scene.key)}, {level} visibility: observed (black), estimate (blue), "
+                    "ground truth (grey)", fontsize=9)
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def render_table(document: dict) -> str:
+    """table.md: CD x 1e3 (mean +- std) and the median seconds per estimate, per method and level."""
+    levels = document["visibility_levels"]
+    rows = []
+    for name, entry in document["methods"].items():
+        cells = [paper_numbers.METHOD_NAMES.get(name, name)]
+        for level in levels:
+            summary = entry["visibility"][level]
+            if summary["cd_mean"] is None:
+                cells.append("all failed")
+                continue
+            failed = f", {summary['num_failures']} failed" if summary["num_failures"] else ""
+            cells.append(f"{summary['cd_mean']:.4f} ± {summary['cd_std']:.4f} "
+                         f"({summary['seconds_median']:.2f} s{failed})")
+        rows.append(cells)
+    header = ["method", *[f"{level} visibility" for level in levels]]
+    return (f"# State estimation on the {document['split']} split: the whole shape from a partial cloud\n\n"
+            f"CD x 1e3 against the whole ground-truth surface (mean ± std over {document['num_test_scenes']} "
+            "test scenes), and the median seconds per estimate (mesh included). Contacts unknown; "
+            f"observation seed {document['seed']}, noise std {document['noise_std']}.\n\n"
+            + markdown_table(header, rows) + "\n")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Runs the estimation for every method and level asked; returns the metrics document."""
+    parser = argparse.ArgumentParser(prog=f"python -m experiments.{EXPERIMENT}", description=__doc__.split("\n")[0])
+    parser.add_argument("--split", choices=SPLITS, default="random", help="the force_gen split whose test "
+                        "scenes are observed (its training scenes train each method)")
+    parser.add_argument("--visibility", choices=(*partial.VISIBILITY_LEVELS, "all"), default="all")
+    parser.add_argument("--noise", type=float, default=0.0, help="Gaussian noise std of the observed points")
+    common.add_common_options(parser)
+    args = parser.parse_args(argv)
+    if not args.noise >= 0:
+        parser.error(f"--noise must be >= 0, got {args.noise}")
+    settings = common.settings_from_args(args)
+    levels = partial.VISIBILITY_LEVELS if args.visibility == "all" else (args.visibility,)
+    split_options = force_gen.split_options(args.split, settings)
+    split = common.make_split(args.split, common.load_dataset(settings.data_path), **split_options)
+    out_dir = Path(args.out or common.default_out(EXPERIMENT, args.split))
+    identity = {"experiment": EXPERIMENT, "split": args.split,
+                "options": {**split_options, "visibility": list(levels), "noise_std": args.noise},
+                "preset": settings.preset.name, "seed": settings.seed,
+                "data": sim.portable_data_path(settings.data_path)}
+    with training.run_dir_lock(out_dir):
+        document = run_locked(split, levels, args.noise, identity, settings, out_dir)
+    print(render_table(document))
+    print(f"wrote {out_dir / common.METRICS_FILE}, {common.TABLE_FILE}, figures/")
+    return document
+
+
+def run_locked(split, levels: Sequence[str], noise: float, identity: dict, settings: common.Settings,
+               out_dir: Path) -> dict:
+    """``main``'s work while the output folder is locked: the harness's folder rules (``experiments.common``:
+    no file it did not write is replaced; another run's results only with ``--fresh``), the estimates, the
+    figures and the files; methods not rerun keep their entries of the same run."""
+    scenes = list(split.test.scenes)
+    common.check_output_folder(out_dir, identity, (), scenes, settings.fresh)
+    kept = common.kept_methods(out_dir, identity, settings.methods)
+    observed = {level: observations(scenes, level, settings.seed, noise) for level in levels}
+    metrics, estimates = dict(kept), {}
+    for name in settings.methods:
+        metrics[name], estimates[name] = run_method(name, split, levels, observed, settings, out_dir)
+    figures = []
+    for level in levels:
+        for index in range(min(settings.preset.figure_scenes, len(scenes))):
+            path = out_dir / "figures" / f"{level}_{common.scene_name(*scenes[index].key)}.png"
+            common.claim(out_dir, [path])
+            write_figure(path, scenes[index], level, observed[level][index],
+                         {name: estimates[name][level][index] for name in estimates}, metrics)
+            figures.append(str(path.relative_to(out_dir)))
+    document = {
+        **identity, "visibility_levels": list(levels), "noise_std": noise, "units": scoring.UNITS,
+        "methods": {name: metrics[name] for name in common.METHODS if name in metrics},
+        "num_train_scenes": len(split.train.scenes), "num_test_scenes": len(scenes),
+        "eval": {"num_points": settings.preset.eval_points, "seed": scoring.EVAL_SEED,
+                 "fscore_taus": list(scoring.FSCORE_TAUS)},
+        "figures": figures,
+    }
+    common.claim(out_dir, [out_dir / common.METRICS_FILE, out_dir / common.TABLE_FILE])
+    write_json(document, out_dir / common.METRICS_FILE)
+    write_text(render_table(document), out_dir / common.TABLE_FILE)
+    return document
+
+
+if __name__ == "__main__":
+    main()

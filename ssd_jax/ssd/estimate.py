@@ -1,0 +1,167 @@
+"""State estimation with SSD: the whole deformed shape from observed surface points and a measured force.
+
+The contact patch is unknown. The networks stay frozen; what is searched is
+the force encoder's contact code c (``contact_code_size`` values, the
+PointNet's pooled output), which enters the force MLP together with the
+measured force f: z = F_force([c, f]). Searching c rather than z keeps the
+measured force in the code exactly as training put it there, and the space
+is 4-d rather than 12-d (VIRDO's inference fits its contact feature too).
+
+The loss is that observed points lie on the surface, so they are fixed
+points of the closest-point field: mean ||OD(p; alpha, z)||^2 over the
+observations (a fixed draw of ``observed_points`` of them). The search, one
+jitted and batched call:
+
+1. candidates: the codes of ``candidates`` contact patches, the object's
+   nominal patch and patches of as many points around random centres on its
+   nominal surface (the rendered template at zero force), so that every
+   candidate is the code of a real contact set;
+2. the candidate of lowest loss wins; optionally the ``refine_top`` best are
+   refined by ``refine_iterations`` Adam steps on c and the lowest loss wins;
+3. the template is displaced under the winner: the mesh.
+
+The defaults were chosen on training scenes of the ``random`` split, at
+camera and occluded visibility (docs/results/state_estimation.md): the
+gradient refinement lowered the loss but not the Chamfer distance (with a
+quarter of the surface seen it overfits the seen part), so it is off.
+
+    mesh = estimate(model, object_id, force, observed)     # or a ReconstructionFailure
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import trimesh
+from scipy.spatial import cKDTree
+
+from ssd_jax import layers
+from ssd_jax.data.partial import checked_observation
+from ssd_jax.methods import ReconstructionFailure, TrainedModel
+from ssd_jax.ssd import model as ssd_model
+from ssd_jax.ssd.reconstruct import nominal_contact, subsample_contact, template_of, to_mesh
+
+
+@dataclasses.dataclass(frozen=True)
+class EstimateConfig:
+    """Settings of SSD's test-time search."""
+
+    candidates: int = 64  # contact patches tried (the nominal one and patches on the nominal surface)
+    refine_iterations: int = 0  # Adam steps on the best codes afterwards (0: none)
+    refine_top: int = 4  # candidates refined together
+    learning_rate: float = 1e-2  # Adam's rate of the refinement
+    observed_points: int = 256  # observations drawn (with replacement) into the loss
+    seed: int = 0  # the patch centres' and the observations' draws
+
+    def __post_init__(self):
+        for name in ("candidates", "refine_top", "observed_points"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"EstimateConfig.{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.refine_iterations, int) or self.refine_iterations < 0:
+            raise ValueError(f"EstimateConfig.refine_iterations must be >= 0, got {self.refine_iterations!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"EstimateConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+
+
+def force_code_from_contact_code(params: dict, codes: jax.Array, force: jax.Array) -> jax.Array:
+    """(R, force_code_size) z of R contact codes (R, c) under one measured force (3,)."""
+    joined = jnp.concatenate([codes, jnp.broadcast_to(force, (codes.shape[0], 3))], axis=1)
+    return layers.dense(params["force"]["force_code"], joined)
+
+
+def fixed_point_losses(params: dict, object_id: jax.Array, force: jax.Array, observed: jax.Array,
+                       codes: jax.Array) -> jax.Array:
+    """(R,) mean ||OD(p)||^2 over the (M, 3) observations under each of R contact codes (R, c)."""
+    z = force_code_from_contact_code(params, codes, force)
+    ids = jnp.full((codes.shape[0],), object_id, jnp.int32)
+    points = jnp.broadcast_to(observed, (codes.shape[0], *observed.shape))
+    displacement = ssd_model.displace(params, ids, z, points)
+    return jnp.mean(jnp.sum(displacement**2, axis=-1), axis=1)
+
+
+def contact_codes(params: dict, patches: jax.Array) -> jax.Array:
+    """(K, c) the force encoder's contact codes of K contact patches (K, P, 3)."""
+    mask = jnp.ones(patches.shape[:2], bool)
+    return layers.force_encoder(params["force"], patches, mask, jnp.zeros((patches.shape[0], 3)))[1]
+
+
+@jax.jit
+def candidate_losses(params: dict, object_id: jax.Array, force: jax.Array, observed: jax.Array,
+                     patches: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Losses (K,) and contact codes (K, c) of K candidate contact patches (K, P, 3)."""
+    codes = contact_codes(params, patches)
+    return fixed_point_losses(params, object_id, force, observed, codes), codes
+
+
+@functools.partial(jax.jit, static_argnames=("iterations", "learning_rate"))
+def refine_codes(params: dict, object_id: jax.Array, force: jax.Array, observed: jax.Array,
+                 codes: jax.Array, iterations: int, learning_rate: float) -> tuple[jax.Array, jax.Array]:
+    """Adam on R contact codes (R, c) at once, networks frozen: (final codes, their losses (R,))."""
+    optimizer = optax.adam(learning_rate)
+    total = lambda c: jnp.sum(fixed_point_losses(params, object_id, force, observed, c))  # noqa: E731
+
+    def step(carry, _):
+        current, state = carry
+        updates, state = optimizer.update(jax.grad(total)(current), state)
+        return (optax.apply_updates(current, updates), state), None
+
+    (codes, _), _ = jax.lax.scan(step, (codes, optimizer.init(codes)), None, length=iterations)
+    return codes, fixed_point_losses(params, object_id, force, observed, codes)
+
+
+@jax.jit
+def render_code(params: dict, template_vertices: jax.Array, object_id: jax.Array, force: jax.Array,
+                code: jax.Array) -> jax.Array:
+    """(V, 3) template vertices displaced under one contact code (c,) and force (3,)."""
+    z = force_code_from_contact_code(params, code[None], force)[0]
+    return template_vertices + ssd_model.displace(params, object_id, z, template_vertices)
+
+
+def candidate_patches(nominal_patch: np.ndarray, surface: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """(count, P, 3): the nominal patch (P, 3), then the P points of ``surface`` nearest random centres."""
+    rng = np.random.default_rng(seed)
+    centres = surface[rng.choice(len(surface), count - 1, replace=len(surface) < count - 1)]
+    _, index = cKDTree(surface).query(centres, k=len(nominal_patch))
+    index = index.reshape(count - 1, len(nominal_patch))
+    return np.concatenate([nominal_patch[None], surface[index]]).astype(np.float32)
+
+
+def estimate(model: TrainedModel, object_id: int, force, observed,
+             config: EstimateConfig = EstimateConfig()) -> trimesh.Trimesh | ReconstructionFailure:
+    """The whole shape of ``object_id`` under the measured ``force`` (3,) from ``observed`` (N, 3) points.
+
+    Raises ValueError for a malformed force or cloud; an object without a
+    trained code or nominal patch, or a non-finite result, is a ReconstructionFailure.
+    """
+    force, observed = checked_observation(force, observed)
+    if object_id not in model.extras["trained_objects"]:
+        trained = ", ".join(map(str, sorted(model.extras["trained_objects"])))
+        return ReconstructionFailure(object_id, None, f"object {object_id} has no trained code "
+                                     f"(trained objects: {trained})")
+    params = model.params
+    template = template_of(model.config)
+    template_vertices = jnp.asarray(template.vertices, jnp.float32)
+    nominal_patch = subsample_contact(nominal_contact(model.extras["trivial_contacts"], object_id),
+                                      model.config.max_contact_points)
+    nominal_code = jax.jit(contact_codes)(params, jnp.asarray(nominal_patch[None]))[0]
+    nominal_surface = np.asarray(render_code(  # the nominal shape, as ``render`` draws it: zero force
+        params, template_vertices, jnp.int32(object_id), jnp.zeros(3, jnp.float32), nominal_code))
+    patches = candidate_patches(nominal_patch, nominal_surface, config.candidates, config.seed)
+    draw = np.random.default_rng(config.seed).integers(0, len(observed), config.observed_points)
+    observed_draw, force_j, object_j = jnp.asarray(observed[draw]), jnp.asarray(force), jnp.int32(object_id)
+    losses, codes = candidate_losses(params, object_j, force_j, observed_draw, jnp.asarray(patches))
+    order = np.argsort(np.where(np.isfinite(losses), np.asarray(losses), np.inf))
+    if config.refine_iterations:
+        codes, losses = refine_codes(params, object_j, force_j, observed_draw, codes[order[:config.refine_top]],
+                                     config.refine_iterations, config.learning_rate)
+        order = np.argsort(np.where(np.isfinite(losses), np.asarray(losses), np.inf))
+    vertices = np.asarray(render_code(params, template_vertices, object_j, force_j, codes[order[0]]))
+    if not np.all(np.isfinite(vertices)):
+        return ReconstructionFailure(object_id, None, "non-finite vertices")
+    return to_mesh(vertices, template)

@@ -1,0 +1,194 @@
+"""State estimation: each method's ``estimate`` on analytic cases, the experiment on an oracle, bad input.
+
+* SSD with hand-set weights whose field OD is exactly the closest-point map onto the plane z = c_0 (c the
+  contact code): observations on the plane z = h must be explained by c_0 = h, and the mesh lies on it.
+* The lookup on sphere scenes (a sphere's centre is 0.05 x force): observations of one scene's sphere pick
+  that scene.
+* VIRDO's recipe lowers its own loss, mean |SDF| at the observations.
+* ``experiments.state_estimation`` with an oracle whose estimate is the known sphere grown by OFFSET: every
+  level's Chamfer x 1e3 is at least OFFSET^2 x 1e3 and only a sampling term above it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from experiments import common, state_estimation
+from ssd_jax import methods
+from ssd_jax.data import Dataset, partial, save
+from ssd_jax.methods import TrainedModel
+from ssd_jax.ssd import config as ssd_configs
+from ssd_jax.ssd import model as ssd_model
+from tests.helpers import make_forces, make_sphere_scene
+
+ssd_estimate = importlib.import_module("ssd_jax.ssd.estimate")
+virdo_estimate = importlib.import_module("ssd_jax.virdo.estimate")
+nearest_estimate = importlib.import_module("ssd_jax.nearest.estimate")
+OFFSET = 0.1
+
+
+def plane_ssd() -> TrainedModel:
+    """A smoke-size SSD whose OD(x) = (0, 0, c_0 - x_z): the closest point of x on the plane z = c_0.
+
+    z_0 = c_0 (force MLP), Psi's hidden unit 0 = z_0 + 10, theta's beta of OD's second layer, unit 1,
+    = z_0 + 2; OD's unit 0 carries x_z + 2 through both layers, unit 1 is c_0 + 2, and the output's z
+    is unit 1 - unit 0. Every other weight of Psi and OD is 0 (FiLM scales 1, shifts 0).
+    """
+    config = ssd_configs.preset("smoke")
+    shapes = jax.eval_shape(lambda: ssd_model.init(jax.random.PRNGKey(0), config, 1))
+    params = jax.tree_util.tree_map(lambda leaf: np.zeros(leaf.shape, np.float32), shapes)
+    rng = np.random.default_rng(0)
+    params["force"] = jax.tree_util.tree_map(  # a random force encoder: the patches' codes differ
+        lambda leaf: rng.normal(0.0, 0.5, leaf.shape).astype(np.float32), params["force"])
+    params["force"]["force_code"] = jax.tree_util.tree_map(np.zeros_like, params["force"]["force_code"])
+    params["force"]["force_code"]["kernel"][0, 0] = 1.0
+    width = config.od_width
+    beta_unit_1 = 3 * width + 1  # theta row 2 * depth + 1 (beta) of the second hidden layer, unit 1
+    params["hyper"][0]["kernel"][config.object_code_size, 0], params["hyper"][0]["bias"][0] = 1.0, 10.0
+    params["hyper"][1]["kernel"][0, beta_unit_1], params["hyper"][1]["bias"][beta_unit_1] = 1.0, -8.0
+    params["od"]["hidden"][0]["kernel"][2, 0], params["od"]["hidden"][0]["bias"][0] = 1.0, 2.0
+    params["od"]["hidden"][1]["kernel"][0, 0] = 1.0
+    params["od"]["output"]["kernel"][0, 2], params["od"]["output"]["kernel"][1, 2] = -1.0, 1.0
+    patch = np.random.default_rng(0).uniform(-0.1, 0.1, (12, 3)).astype(np.float32)
+    return TrainedModel("ssd", jax.tree_util.tree_map(jnp.asarray, params), config, 0, 0.0, 0, "",
+                        extras={"trivial_contacts": {0: patch}, "trained_objects": frozenset({0})})
+
+
+def plane_points(height: float, count: int = 300) -> np.ndarray:
+    xy = np.random.default_rng(1).uniform(-0.4, 0.4, (count, 2))
+    return np.column_stack([xy, np.full(count, height)]).astype(np.float32)
+
+
+def test_plane_field_is_the_closest_point_map_of_its_code():
+    model = plane_ssd()
+    points = np.random.default_rng(2).uniform(-1, 1, (50, 3)).astype(np.float32)
+    codes = jnp.array([[0.3, 0.0, 0.0, 0.0], [-0.2, 0.5, 0.1, 0.0]])
+    losses = jax.jit(ssd_estimate.fixed_point_losses)(model.params, jnp.int32(0), jnp.zeros(3), points, codes)
+    expected = [np.mean((points[:, 2] - h) ** 2) for h in (0.3, -0.2)]
+    np.testing.assert_allclose(losses, expected, rtol=1e-5)
+
+
+def test_ssd_estimate_recovers_the_code_of_the_observed_plane():
+    config = ssd_estimate.EstimateConfig(candidates=1, refine_iterations=300, refine_top=1, learning_rate=0.05,
+                                         observed_points=128)
+    mesh = ssd_estimate.estimate(plane_ssd(), 0, np.array([1.0, 0.0, 0.0]), plane_points(0.3), config)
+    assert isinstance(mesh, trimesh.Trimesh)
+    np.testing.assert_allclose(mesh.vertices[:, 2], 0.3, atol=0.01)
+
+
+def test_ssd_candidate_search_keeps_the_best_fitting_patch():
+    model = plane_ssd()
+    observed = plane_points(0.05)
+    one = ssd_estimate.estimate(model, 0, np.zeros(3), observed, ssd_estimate.EstimateConfig(candidates=1))
+    many = ssd_estimate.estimate(model, 0, np.zeros(3), observed, ssd_estimate.EstimateConfig(candidates=32))
+    residual = lambda mesh: np.mean((mesh.vertices[:, 2] - 0.05) ** 2)  # noqa: E731
+    assert residual(many) <= residual(one)  # the nominal patch is one of the 32 candidates
+
+
+def sphere_dataset() -> Dataset:
+    rng = np.random.default_rng(0)
+    scenes = [make_sphere_scene(0, None, np.zeros(3), rng, num_surface=800)]
+    scenes += [make_sphere_scene(0, j, force, rng, num_surface=800)
+               for j, force in enumerate(make_forces(5, rng))]
+    return Dataset(tuple(scenes))
+
+
+def test_nearest_estimate_picks_the_scene_the_observations_lie_on(tmp_path):
+    dataset = sphere_dataset()
+    model = methods.get("nearest").fit(dataset, tmp_path / "nearest", preset="smoke")
+    for scene in dataset.scenes:
+        observed = partial.observe(scene, "occluded")
+        answer = nearest_estimate.estimate(model, 0, scene.force, observed)
+        centre = 0.05 * scene.force
+        assert np.allclose(np.linalg.norm(answer.points - centre, axis=1), 0.4, atol=1e-4)
+
+
+def test_nearest_estimate_fails_for_an_object_without_scenes(tmp_path):
+    model = methods.get("nearest").fit(sphere_dataset(), tmp_path / "nearest", preset="smoke")
+    result = nearest_estimate.estimate(model, 7, np.zeros(3), plane_points(0.0))
+    assert isinstance(result, methods.ReconstructionFailure) and "object 7" in result.reason
+
+
+def test_virdo_recipe_lowers_the_mean_absolute_sdf():
+    from ssd_jax.virdo import config as virdo_configs
+    from ssd_jax.virdo import model as virdo_model
+
+    config = virdo_configs.preset("smoke")
+    params = virdo_model.fresh_params(config, 1)
+    observed = jnp.asarray(plane_points(0.1, 256))
+    start = jnp.full((config.main.contact_code_size,), 0.01)
+    loss_at_start = virdo_estimate.mean_abs_sdf(params, jnp.int32(0), jnp.ones(3), observed, start)
+    _, loss_after = virdo_estimate.fit_contact_code(params, jnp.int32(0), jnp.ones(3), observed, start, 60, 3e-2)
+    assert float(loss_after) < float(loss_at_start)
+
+
+@pytest.mark.parametrize("force, observed, message", [
+    (np.array([np.nan, 0, 0]), plane_points(0.0), "3 finite numbers"),
+    (np.zeros(2), plane_points(0.0), "3 finite numbers"),
+    (np.zeros(3), np.zeros((0, 3)), "non-empty"),
+    (np.zeros(3), np.zeros((5, 2)), "non-empty"),
+    (np.zeros(3), np.full((4, 3), np.inf), "4 of 4 have a non-finite"),
+])
+def test_every_method_refuses_a_bad_observation(tmp_path, force, observed, message):
+    with pytest.raises(ValueError, match=message):
+        ssd_estimate.estimate(plane_ssd(), 0, force, observed)
+    nearest = methods.get("nearest").fit(sphere_dataset(), tmp_path / "nearest", preset="smoke")
+    with pytest.raises(ValueError, match=message):
+        nearest_estimate.estimate(nearest, 0, force, observed)
+
+
+def test_ssd_estimate_of_an_untrained_object_is_a_failure():
+    result = ssd_estimate.estimate(plane_ssd(), 3, np.zeros(3), plane_points(0.0))
+    assert isinstance(result, methods.ReconstructionFailure) and "object 3" in result.reason
+
+
+class OracleEstimator:
+    """A stand-in method: its estimate is the known sphere of (object, force), grown by OFFSET."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True):
+        return TrainedModel(self.name, params={}, config=None, num_params=7, train_seconds=1.5, epochs=2,
+                            out_dir=str(out_dir))
+
+    def estimate(self, model, object_id, force, observed):
+        mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.4 + 0.1 * object_id + OFFSET)
+        return mesh.apply_translation(0.05 * np.asarray(force, np.float64))
+
+
+def test_state_estimation_experiment_scores_every_level(tmp_path, monkeypatch):
+    rng = np.random.default_rng(0)
+    scenes = []
+    for obj in range(2):
+        scenes.append(make_sphere_scene(obj, None, np.zeros(3), rng, num_surface=1000))
+        scenes += [make_sphere_scene(obj, obj * 4 + j, f, rng, num_surface=1000)
+                   for j, f in enumerate(make_forces(4, rng))]
+    data = save(Dataset(tuple(scenes)), tmp_path / "spheres.npz")
+    oracles = {name: OracleEstimator(name) for name in ("ssd", "nearest")}
+    monkeypatch.setattr(state_estimation.methods, "get", lambda name: oracles[name])
+    out = tmp_path / "out"
+    argv = ["--preset", "smoke", "--data", str(data), "--out", str(out), "--quiet"]
+    document = state_estimation.main(argv + ["--method", "ssd"])
+    document = state_estimation.main(argv + ["--method", "nearest"])  # keeps SSD's entry of the same run
+    assert set(document["methods"]) == {"ssd", "nearest"}
+    assert document == json.loads((out / common.METRICS_FILE).read_text())
+    for entry in document["methods"].values():
+        assert set(entry["visibility"]) == set(partial.VISIBILITY_LEVELS)
+        for level, summary in entry["visibility"].items():
+            rows = [e for e in entry["per_scene"] if e["visibility"] == level]
+            assert len(rows) == summary["num_scenes"] == document["num_test_scenes"] == 2
+            assert OFFSET**2 * 1e3 <= summary["cd_mean"] < 1.3 * OFFSET**2 * 1e3
+            assert summary["seconds_median"] > 0
+    assert all((out / figure).exists() for figure in document["figures"])
+    table = (out / common.TABLE_FILE).read_text()
+    assert "occluded visibility" in table and "Nearest scene" in table
+    with pytest.raises(common.OutputConflictError, match="--fresh"):
+        state_estimation.main(argv + ["--method", "ssd", "--noise", "0.01"])
