@@ -213,7 +213,7 @@ class Viewer:
 
     def _build_gui(self) -> None:
         gui, session = self.server.gui, self.session
-        self.server.gui.configure_theme(control_width="large", show_share_button=False)
+        gui.configure_theme(control_width="large", show_share_button=False)
         gui.main_panel.dock_right()
         gui.add_markdown(f"**SSD** `{session.run_dir}` on `{session.data_path.name}`")
         self.object_options = {f"{i}: {session.object_names[i]}": i for i in session.objects}
