@@ -4,6 +4,7 @@
                                       [--preset cpu] [--option k=v ...] [--seed N] [--fresh]
     python -m ssd_jax [--debug] render --run RUN --object I --force FX,FY,FZ [--contact FILE] --out mesh.ply
     python -m ssd_jax [--debug] evaluate --run RUN [--points N]
+    python -m ssd_jax [--debug] estimate --run RUN --object I --force FX FY FZ --points observed.ply --out mesh.ply
 
 ``train`` refuses a split whose test set holds an object without any training
 scene, trains, then records in ``RUN/cli.json`` the method, the data path, a
@@ -28,6 +29,13 @@ used.
 existing ``metrics.json`` as it was, when the data at the recorded path no
 longer has the recorded fingerprint, and when every test scene fails and a
 ``metrics.json`` is there to lose (without one, the failures are written).
+
+``estimate`` is state estimation: the whole shape of the object under the
+measured force from observed surface points (a ``.ply`` point cloud or mesh,
+whose vertices are taken, a ``.npy`` (N, 3) array or a text file of rows), the
+contact unknown (each method's ``estimate``). An empty, non-finite or
+misshapen cloud and an object without training scenes are refused; a force
+outside the training range is warned about, with the range.
 
 A refusal or an error of the input (``DataError``, invalid JSON, a missing
 file) is one line on stderr, ``error: ...``, with exit status 1 (argparse's
@@ -60,6 +68,7 @@ SEED_LIMIT = 2**31  # seeds 0 <= N < 2^31: every method's PRNG keys (seed and se
 MAX_EVAL_POINTS = 1_000_000  # points per mesh evaluate may draw (100x the tables' 10,000)
 MAX_CONTACT_FILE_BYTES = 16 * 2**20  # a contact file larger than this is refused before it is read
 MAX_CONTACT_POINTS = 100_000
+MAX_OBSERVED_FILE_BYTES = 256 * 2**20  # an observed cloud larger than this is refused before it is read
 SHAPE_REACH_WARNING = 0.1  # a rendered shape reaching this far past the frame [-1, 1]^3 is warned about
 
 
@@ -312,6 +321,66 @@ def command_render(args: argparse.Namespace) -> None:
           f"{shape.is_watertight}, rendered in {milliseconds:.1f} ms")
 
 
+def _read_observed(path: Path) -> np.ndarray:
+    """The raw (N, 3) array of an observed-points file: a .ply's vertices, a .npy array or text rows."""
+    if not path.is_file():
+        refuse(f"--points {path}: no such file")
+    if path.stat().st_size > MAX_OBSERVED_FILE_BYTES:
+        refuse(f"--points {path}: {path.stat().st_size:,} bytes, more than the {MAX_OBSERVED_FILE_BYTES:,} an "
+               "observed cloud may have")
+    try:
+        if path.suffix == ".ply":
+            import trimesh
+
+            return np.asarray(trimesh.load(path, process=False).vertices)
+        return np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.loadtxt(path, ndmin=2)
+    except (ValueError, OSError, EOFError, AttributeError, KeyError, IndexError) as error:
+        refuse(f"--points {path}: not a .ply point cloud, a .npy array or a text file of rows 'x y z' ({error})")
+
+
+def _load_observed(path: Path) -> np.ndarray:
+    """(N, 3) float32 observed points of a file, refused unless a non-empty, real, finite (N, 3) cloud."""
+    raw = _read_observed(path)
+    if raw.dtype.kind not in "fiu":
+        refuse(f"{path}: observed points must be real numbers, got dtype {raw.dtype}")
+    if raw.ndim != 2 or raw.shape[1] != 3 or len(raw) == 0:
+        refuse(f"{path}: observed points must be a non-empty (N, 3) cloud, got shape {raw.shape}")
+    with np.errstate(over="ignore"):
+        observed = raw.astype(np.float32)
+    bad = int(np.sum(~np.all(np.isfinite(observed), axis=1)))
+    if bad:
+        refuse(f"{path}: {bad} of {len(observed)} observed points have a NaN/inf coordinate")
+    return observed
+
+
+def command_estimate(args: argparse.Namespace) -> None:
+    """``estimate``: the whole shape from observed points and the measured force, as a PLY, or a refusal."""
+    run_dir, out = Path(args.run), Path(args.out)
+    recorded = _recorded(run_dir)
+    force = np.asarray(args.force, np.float32)
+    if not np.all(np.isfinite(force)):
+        refuse(f"--force {' '.join(map(str, args.force))}: the force must be three finite (float32) numbers")
+    observed = _load_observed(Path(args.points))
+    _check_query(_training_range(recorded, run_dir), run_dir, args.object, None, force)
+    method = methods.get(recorded["method"])
+    model = _naming_invalid_json(run_dir, lambda: method.load(run_dir))
+    start = time.perf_counter()
+    shape = methods.finite_or_failure(method.estimate(model, args.object, force, observed), args.object, None)
+    seconds = time.perf_counter() - start
+    if isinstance(shape, methods.ReconstructionFailure):
+        refuse(f"no estimate for object {args.object}: {shape.reason}; {_kept_or_not(out)}")
+    if isinstance(shape, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
+        import trimesh
+
+        path = export_mesh(trimesh.PointCloud(shape.points), out)
+        print(f"{path}: {len(shape.points)} surface points (a point cloud) from {len(observed)} observed points, "
+              f"in {seconds:.2f} s")
+        return
+    path = export_mesh(shape, out)
+    print(f"{path}: {len(shape.vertices)} vertices, {len(shape.faces)} faces, watertight {shape.is_watertight}, "
+          f"estimated from {len(observed)} observed points in {seconds:.2f} s (first call compiles)")
+
+
 def _check_fingerprint(recorded: dict, fingerprint: str, data_path: str, run_dir: Path) -> None:
     """Refuses data whose content is not what the run was trained on (a legacy run: a warning)."""
     cli_path = run_dir / CLI_FILE
@@ -411,6 +480,15 @@ def main(argv: list[str] | None = None) -> None:
     evaluate.add_argument("--points", type=_bounded_int(1, MAX_EVAL_POINTS),
                           default=scoring.EVAL_SURFACE_POINTS, help="points sampled per mesh")
     evaluate.set_defaults(handler=command_evaluate)
+
+    estimate = commands.add_parser("estimate", help="the whole shape from observed points and a measured force")
+    estimate.add_argument("--run", required=True)
+    estimate.add_argument("--object", type=int, required=True)
+    estimate.add_argument("--force", type=float, nargs=3, required=True, metavar=("FX", "FY", "FZ"),
+                          help="the measured force; a negative value in plain decimals (-2.5, not -2.5e0)")
+    estimate.add_argument("--points", required=True, help=".ply, .npy or text file of (N, 3) observed points")
+    estimate.add_argument("--out", required=True, help="output .ply")
+    estimate.set_defaults(handler=command_estimate)
 
     view = commands.add_parser("view", help="serve the interactive viewer of an SSD run (viser, in the browser)")
     view.add_argument("--run", required=True, help="SSD run directory")

@@ -271,3 +271,61 @@ def test_smaller_cases_a_data_error_exits_1_without_a_traceback(trained, tmp_pat
         "error: object 3 has 3 deformations, fewer than the 5 to withhold (option num_withheld) "
         "(python -m ssd_jax --debug train ... shows the traceback)"]
     assert not (tmp_path / "r").exists()
+
+
+# State estimation at the command line: the whole shape from observed points, bad clouds refused.
+
+
+def observed_ply(trained, path: Path) -> tuple[Path, np.ndarray]:
+    """A camera's view of object 3's first deformed scene, as a PLY point cloud; (path, that scene's force)."""
+    from ssd_jax.data import partial
+
+    scene = trained.dataset.deformed(3)[0]
+    trimesh.PointCloud(partial.observe(scene, "camera")).export(path)
+    return path, scene.force
+
+
+def test_estimate_writes_a_watertight_mesh_from_observed_points(trained, tmp_path, capsys):
+    points, force = observed_ply(trained, tmp_path / "seen.ply")
+    out = tmp_path / "estimate.ply"
+    cli.main(["estimate", "--run", str(trained.run), "--object", "3", "--force", *map(str, force),
+              "--points", str(points), "--out", str(out)])
+    mesh = trimesh.load(out, force="mesh", process=False)
+    assert mesh.is_watertight and np.all(np.isfinite(mesh.vertices))
+    assert "warning" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("cloud, message", [
+    (np.zeros((0, 3)), "must be a non-empty (N, 3) cloud, got shape (0, 3)"),
+    (np.array([[0.1, 0.2, np.nan], [0.0, 0.0, 0.0]]), "1 of 2 observed points have a NaN/inf coordinate"),
+    (np.zeros((4, 2)), "must be a non-empty (N, 3) cloud, got shape (4, 2)"),
+])
+def test_estimate_refuses_a_bad_cloud_and_keeps_the_previous_ply(trained, previous_ply, tmp_path, capsys, cloud,
+                                                                  message):
+    path, before = previous_ply
+    bad = tmp_path / "bad.npy"
+    np.save(bad, cloud)
+    code, _ = refusal(capsys, ["estimate", "--run", str(trained.run), "--object", "3", "--force", "0", "1", "0",
+                               "--points", str(bad), "--out", str(path)])
+    assert code == f"error: {bad}: observed points {message}" or code == f"error: {bad}: {message}"
+    assert path.read_bytes() == before
+
+
+def test_estimate_refuses_a_missing_cloud_and_an_unknown_object(trained, tmp_path, capsys):
+    points, force = observed_ply(trained, tmp_path / "seen.ply")
+    code, _ = refusal(capsys, ["estimate", "--run", str(trained.run), "--object", "3", "--force", "0", "1", "0",
+                               "--points", str(tmp_path / "none.ply"), "--out", str(tmp_path / "e.ply")])
+    assert code == f"error: --points {tmp_path / 'none.ply'}: no such file"
+    code, _ = refusal(capsys, ["estimate", "--run", str(trained.run), "--object", "5", "--force", "0", "1", "0",
+                               "--points", str(points), "--out", str(tmp_path / "e.ply")])
+    assert code.startswith("error: --object 5: object 5 has no trained code")
+    assert not (tmp_path / "e.ply").exists()
+
+
+def test_estimate_warns_of_a_force_outside_the_training_range(trained, tmp_path, capsys):
+    points, _ = observed_ply(trained, tmp_path / "seen.ply")
+    cli.main(["estimate", "--run", str(trained.run), "--object", "3", "--force", "-1000000", "0", "0",
+              "--points", str(points), "--out", str(tmp_path / "e.ply")])
+    low, high = force_range(trained.dataset, 3)
+    assert f"warning: |force| = 1e+06 is outside object 3's training range [{low:.4g}, {high:.4g}]" \
+        in capsys.readouterr().err
