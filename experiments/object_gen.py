@@ -7,9 +7,14 @@ as before plus k of the target's deformations, chosen by ``--seed``, in
 training; the others in test). The paper's target is object 2;
 ``--target all`` runs every object in turn, each with its own training.
 
-    python -m experiments.object_gen --k 0|1|2|3|4 [--target 2|all]
+    python -m experiments.object_gen --k 0|1|2|3|4 [--target 2|all] [--adapt]
                                      [--method ssd|virdo|all] [--preset paper|cpu|smoke]
                                      [--data PATH] [--out DIR] [--seed N] [--fresh]
+
+``--adapt`` (SSD) does not retrain: SSD trained once without the target
+learns only the target's code from the split's training scenes of it
+(``experiments.adaptation``), written to ``<stem>_adapt`` beside the
+retrained run it is compared with.
 
 Writes by default ``results/object_gen/no_deformed`` (k = 0) or
 ``results/object_gen/k<k>`` for the paper's target; another target T goes to
@@ -23,7 +28,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from experiments import common, paper_numbers, tables
+from experiments import adaptation, common, paper_numbers, tables
 from ssd_jax import methods
 
 EXPERIMENT = "object_gen"
@@ -75,8 +80,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--target", type=parse_target, default=None,
                         help="target object id, or 'all' (default: the preset's, object 2 "
                              "as in the paper; object 1 on the smoke data)")
+    parser.add_argument("--adapt", action="store_true",
+                        help="SSD without retraining: fit only the target's code to a model trained without it, "
+                             "beside the retrained run of --out (experiments.adaptation)")
     common.add_common_options(parser)
     args = parser.parse_args(argv)
+    if args.adapt and args.method != "ssd":
+        parser.error(f"--adapt is SSD's; got --method {args.method}")
     settings = common.settings_from_args(args)
     dataset = common.load_dataset(settings.data_path)
     target = settings.preset.target if args.target is None else args.target
@@ -98,6 +108,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
         planned.append((out_dir, options, split))
     documents = []
     for out_dir, options, split in planned:
+        if args.adapt:
+            target_id = options["target"]
+            base = "adapt_base" if target_id == paper_numbers.PAPER_TARGET_OBJECT else f"adapt_base_target{target_id}"
+            documents.append(adaptation.run(args.k, target_id, split, split_name(args.k), options, dataset, settings,
+                                            out_dir.with_name(out_dir.name + "_adapt"), out_dir.parent / base,
+                                            out_dir))
+            continue
         document = common.run_split(EXPERIMENT, split_name(args.k), split, settings, out_dir,
                                     options, render_table=render_table)
         common.print_summary(document, out_dir)

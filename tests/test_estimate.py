@@ -1,7 +1,9 @@
-"""State estimation: each method's ``estimate`` on analytic cases, the experiment on an oracle, bad input.
+"""State estimation and new-object adaptation: analytic cases, the experiment on an oracle, bad input.
 
 * SSD with hand-set weights whose field OD is exactly the closest-point map onto the plane z = c_0 (c the
   contact code): observations on the plane z = h must be explained by c_0 = h, and the mesh lies on it.
+* SSD's ``adapt`` with the same construction, the plane's height read from the object code: a new object
+  whose scenes are the plane z = h gets alpha_0 = h, and nothing else changes.
 * The lookup on sphere scenes (a sphere's centre is 0.05 x force): observations of one scene's sphere pick
   that scene.
 * VIRDO's recipe lowers its own loss, mean |SDF| at the observations.
@@ -20,12 +22,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from experiments import common, state_estimation
+from experiments import adaptation, common, object_gen, state_estimation
 from ssd_jax import methods
-from ssd_jax.data import Dataset, partial, save
+from ssd_jax.data import DataError, Dataset, Scene, partial, save
 from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as ssd_configs
 from ssd_jax.ssd import model as ssd_model
+from ssd_jax.ssd.adapt import adapt
 from tests.helpers import make_forces, make_sphere_scene
 
 ssd_estimate = importlib.import_module("ssd_jax.ssd.estimate")
@@ -34,11 +37,12 @@ nearest_estimate = importlib.import_module("ssd_jax.nearest.estimate")
 OFFSET = 0.1
 
 
-def plane_ssd() -> TrainedModel:
-    """A smoke-size SSD whose OD(x) = (0, 0, c_0 - x_z): the closest point of x on the plane z = c_0.
+def plane_ssd(height_from: str = "contact code") -> TrainedModel:
+    """A smoke-size SSD whose OD(x) = (0, 0, h - x_z): the closest point of x on the plane z = h, where h
+    is the contact code's c_0 (``height_from="contact code"``) or the object code's alpha_0 ("object code").
 
-    z_0 = c_0 (force MLP), Psi's hidden unit 0 = z_0 + 10, theta's beta of OD's second layer, unit 1,
-    = z_0 + 2; OD's unit 0 carries x_z + 2 through both layers, unit 1 is c_0 + 2, and the output's z
+    z_0 = c_0 (force MLP), Psi's hidden unit 0 = h + 10, theta's beta of OD's second layer, unit 1,
+    = h + 2; OD's unit 0 carries x_z + 2 through both layers, unit 1 is h + 2, and the output's z
     is unit 1 - unit 0. Every other weight of Psi and OD is 0 (FiLM scales 1, shifts 0).
     """
     config = ssd_configs.preset("smoke")
@@ -51,7 +55,8 @@ def plane_ssd() -> TrainedModel:
     params["force"]["force_code"]["kernel"][0, 0] = 1.0
     width = config.od_width
     beta_unit_1 = 3 * width + 1  # theta row 2 * depth + 1 (beta) of the second hidden layer, unit 1
-    params["hyper"][0]["kernel"][config.object_code_size, 0], params["hyper"][0]["bias"][0] = 1.0, 10.0
+    height_input = config.object_code_size if height_from == "contact code" else 0  # Psi's input [alpha, z]
+    params["hyper"][0]["kernel"][height_input, 0], params["hyper"][0]["bias"][0] = 1.0, 10.0
     params["hyper"][1]["kernel"][0, beta_unit_1], params["hyper"][1]["bias"][beta_unit_1] = 1.0, -8.0
     params["od"]["hidden"][0]["kernel"][2, 0], params["od"]["hidden"][0]["bias"][0] = 1.0, 2.0
     params["od"]["hidden"][1]["kernel"][0, 0] = 1.0
@@ -90,6 +95,42 @@ def test_ssd_candidate_search_keeps_the_best_fitting_patch():
     many = ssd_estimate.estimate(model, 0, np.zeros(3), observed, ssd_estimate.EstimateConfig(candidates=32))
     residual = lambda mesh: np.mean((mesh.vertices[:, 2] - 0.05) ** 2)  # noqa: E731
     assert residual(many) <= residual(one)  # the nominal patch is one of the 32 candidates
+
+
+def plane_scene(object_id: int, deform_id: int | None, height: float) -> Scene:
+    """The plane z = height as a scene: points above and below it, their closest points, its surface."""
+    rng = np.random.default_rng(object_id * 10 + (deform_id or 0))
+    xy = rng.uniform(-0.4, 0.4, (400, 2))
+    z = np.concatenate([np.full(100, height), height + rng.uniform(-0.3, 0.3, 300)])
+    points = np.column_stack([xy, z])
+    nominal = deform_id is None
+    return Scene(object_id=object_id, deform_id=deform_id, points=points, sdf=z - height,
+                 normals=np.tile([0.0, 0.0, 1.0], (400, 1)), closest=np.column_stack([xy, np.full(400, height)]),
+                 surface=plane_points(height, 500), contact=np.zeros((0, 3)) if nominal else points[:5],
+                 force=np.zeros(3) if nominal else np.array([1.0, 0.0, 0.0]), scale=1.0)
+
+
+def test_adapt_fits_the_code_of_a_new_object_with_the_networks_frozen():
+    model = plane_ssd(height_from="object code")
+    adapted = adapt(model, plane_scene(1, None, 0.25), [plane_scene(1, 7, 0.25)])
+    assert float(adapted.params["alpha"][1, 0]) == pytest.approx(0.25, abs=0.01)
+    frozen = jax.tree_util.tree_map(np.array_equal, {k: model.params[k] for k in ("force", "hyper", "od")},
+                                    {k: adapted.params[k] for k in ("force", "hyper", "od")})
+    assert all(jax.tree_util.tree_leaves(frozen))
+    np.testing.assert_array_equal(adapted.params["alpha"][0], model.params["alpha"][0])
+    assert adapted.extras["trained_objects"] == {0, 1} and 1 in adapted.extras["trivial_contacts"]
+    mesh = methods.get("ssd").render(adapted, 1, None, np.zeros(3))
+    np.testing.assert_allclose(mesh.vertices[:, 2], 0.25, atol=0.01)
+
+
+@pytest.mark.parametrize("scenes, message", [
+    ((plane_scene(0, None, 0.1),), "already has a trained code"),
+    ((plane_scene(1, 3, 0.1),), "nominal scene first"),
+    ((plane_scene(1, None, 0.1), plane_scene(2, 3, 0.1)), "must be object 1's"),
+])
+def test_adapt_refuses_scenes_that_are_not_a_new_object(scenes, message):
+    with pytest.raises(DataError, match=message):
+        adapt(plane_ssd(), scenes[0], scenes[1:])
 
 
 def sphere_dataset() -> Dataset:
@@ -192,3 +233,36 @@ def test_state_estimation_experiment_scores_every_level(tmp_path, monkeypatch):
     assert "occluded visibility" in table and "Nearest scene" in table
     with pytest.raises(common.OutputConflictError, match="--fresh"):
         state_estimation.main(argv + ["--method", "ssd", "--noise", "0.01"])
+
+
+class PlaneSSD:
+    """SSD whose fit returns the hand-set planar model (object 0 trained); the rest is SSD's own."""
+
+    def __init__(self, ssd):
+        self.ssd = ssd
+
+    def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True):
+        assert {s.object_id for s in train} == {0}  # the base run never sees the target
+        return plane_ssd(height_from="object code")
+
+    def reconstruct(self, model, scenes):
+        return self.ssd.reconstruct(model, scenes)
+
+
+def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypatch):
+    scenes = [plane_scene(obj, None, height) for obj, height in ((0, 0.1), (1, 0.25))]
+    scenes += [plane_scene(obj, obj * 10 + j, height) for obj, height in ((0, 0.1), (1, 0.25)) for j in range(4)]
+    data = save(Dataset(tuple(scenes)), tmp_path / "planes.npz")
+    plane = PlaneSSD(methods.get("ssd"))
+    monkeypatch.setattr(adaptation.methods, "get", lambda name: plane)
+    out = tmp_path / "k2"
+    (document,) = object_gen.main(["--k", "2", "--target", "1", "--adapt", "--preset", "smoke", "--data", str(data),
+                                   "--out", str(out), "--quiet"])
+    assert document == json.loads((tmp_path / "k2_adapt" / common.METRICS_FILE).read_text())
+    entry = document["methods"]["ssd"]
+    assert entry["num_scenes"] == document["num_test_scenes"] == 2 and entry["num_failures"] == 0
+    # the disc it renders on z = 0.25 against the square test surfaces; a plane 0.05 off would add 2.5 alone,
+    # the base object's height (0.1) 22.5
+    assert entry["cd_mean"] < 0.05**2 * 1e3
+    assert document["adaptation"]["retraining"] is None  # no retrained run of the split in --out
+    assert "not run" in (tmp_path / "k2_adapt" / common.TABLE_FILE).read_text()

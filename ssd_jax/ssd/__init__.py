@@ -5,10 +5,12 @@
     meshes = reconstruct(model, test.scenes)              # one watertight mesh per scene
     mesh = render(model, object_id, contact, force)
     mesh = estimate(model, object_id, force, observed)   # contact unknown: from observed points
+    model = adapt(model, nominal_scene, deformed_scenes)  # a new object, the networks frozen
 
 Modules: ``config`` (SSDConfig and presets), ``model`` (the networks),
 ``loss`` (the objective), ``train`` (the run on disk), ``reconstruct`` (the
-template and its rendering), ``estimate`` (the shape from a partial point cloud).
+template and its rendering), ``estimate`` (the shape from a partial point cloud), ``adapt``
+(a new object's code fitted to its scenes).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 from ssd_jax.data import Dataset
 from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as configs
+from ssd_jax.ssd.adapt import adapt
 from ssd_jax.ssd.config import SSDConfig
 from ssd_jax.ssd.estimate import estimate
 from ssd_jax.ssd.reconstruct import reconstruct, render
@@ -48,4 +51,4 @@ def load(run_dir: str | Path) -> TrainedModel:
     return trained_model(load_run(run_dir))
 
 
-__all__ = ["PRESETS", "SSDConfig", "configs", "estimate", "fit", "load", "reconstruct", "render"]
+__all__ = ["PRESETS", "SSDConfig", "adapt", "configs", "estimate", "fit", "load", "reconstruct", "render"]

@@ -1,0 +1,105 @@
+"""A new object without retraining (``python -m experiments.object_gen --k K --adapt``), beside retraining.
+
+SSD is trained once on every scene of the *other* objects (the base run,
+``results/object_gen/adapt_base[_target<T>]/runs/ssd``, reused by every k).
+For split k (``object_gen``'s: the target's nominal shape plus k of its
+deformations in training), ``ssd_jax.ssd.adapt`` fits only the target's code
+to those k + 1 scenes, the networks frozen, and the adapted model
+reconstructs the split's test scenes. Retraining is the ordinary
+``object_gen`` run of the same split (its metrics.json in
+``results/object_gen/<stem>``, read when it is there and of the same run):
+its CD and training time stand beside the adaptation's CD and seconds.
+
+Writes ``<stem>_adapt[_target<T>]/`` (metrics.json in the harness's schema,
+the adapted SSD as method ``ssd``, plus ``adaptation``: its seconds, the base
+run's training seconds and the retraining entry; and table.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+from experiments import common
+from ssd_jax import methods, scoring, sim, training
+from ssd_jax.data import Dataset
+from ssd_jax.data.splits import Split
+from ssd_jax.io import markdown_table, write_json, write_text
+from ssd_jax.ssd.adapt import AdaptConfig, adapt
+
+
+def base_split(dataset: Dataset, target: int) -> Split:
+    """Every scene of the objects other than ``target`` to train on (nothing to test)."""
+    return Split(train=Dataset(tuple(s for s in dataset if s.object_id != target)), test=Dataset(()))
+
+
+def retraining_entry(out_dir: Path, identity: dict) -> dict | None:
+    """SSD's entry of the ordinary object_gen run of the same split in ``out_dir``, or None if absent."""
+    document = common.harness_document(out_dir / common.METRICS_FILE)
+    if document is None or common.identity_differences(document, identity) or "ssd" not in document["methods"]:
+        return None
+    entry = document["methods"]["ssd"]
+    return {"cd_mean": entry["cd_mean"], "cd_std": entry["cd_std"], "train_seconds": entry["train_seconds"],
+            "num_failures": entry["num_failures"], "source": str(Path(out_dir.name) / common.METRICS_FILE)}
+
+
+def render_table(document: dict) -> str:
+    """table.md: the adaptation's CD and seconds beside retraining's."""
+    adapted, facts = document["methods"]["ssd"], document["adaptation"]
+    retrain, config = facts["retraining"], facts["adapt_config"]
+    cells = [f"{document['options']['k']}", f"{adapted['cd_mean']:.4f} ± {adapted['cd_std']:.4f}",
+             f"{facts['adapt_seconds']:.1f} s"]
+    if retrain is None:
+        cells += ["not run", "-", "-"]
+    else:
+        cells += [f"{retrain['cd_mean']:.4f} ± {retrain['cd_std']:.4f}", f"{retrain['train_seconds']:.0f} s",
+                  f"{adapted['cd_mean'] / retrain['cd_mean']:.2f}x CD in "
+                  f"{100 * facts['adapt_seconds'] / retrain['train_seconds']:.1f} % of the time"]
+    header = ["k", "adapted CD x 1e3", "adaptation", "retrained CD x 1e3", "retraining", "adapted / retrained"]
+    return (f"# A new object without retraining: target {document['options']['target']}, k = "
+            f"{document['options']['k']}\n\nSSD trained once without the target (base run: "
+            f"{facts['base_train_seconds']:.0f} s), then only the target's code fitted to its k + 1 training scenes "
+            f"({config['code_steps']} Adam steps at {config['code_lr']:g}"
+            f"{', then ' + str(config['finetune_steps']) + ' on every parameter' if config['finetune_steps'] else ''}"
+            "), against retraining on the split. Test scenes: "
+            f"{document['num_test_scenes']}.\n\n" + markdown_table(header, [cells]) + "\n")
+
+
+def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dataset,
+        settings: common.Settings, out_dir: Path, base_dir: Path, retrain_dir: Path) -> dict:
+    """Adapts the base run to split k's target, scores it, writes ``out_dir``; returns the document."""
+    identity = {"experiment": "object_gen", "split": split_name, "options": options,
+                "preset": settings.preset.name, "seed": settings.seed,
+                "data": sim.portable_data_path(settings.data_path)}
+    adapt_identity = {**identity, "experiment": "object_gen_adapt"}
+    ssd = methods.get("ssd")
+    with training.run_dir_lock(out_dir):
+        common.check_output_folder(out_dir, adapt_identity, (), split.test.scenes, settings.fresh)
+        base, _ = common.fit_method(ssd, base_split(dataset, target), settings, base_dir / "runs" / "ssd")
+        target_scenes = [s for s in split.train if s.object_id == target]
+        nominal = next(s for s in target_scenes if s.is_nominal)
+        started = time.perf_counter()
+        adapted = adapt(base, nominal, [s for s in target_scenes if not s.is_nominal])
+        adapt_seconds = time.perf_counter() - started
+        scenes = list(split.test.scenes)
+        outputs, _ = common.reconstruct_scenes(ssd, adapted, scenes, settings.progress)
+        per_scene, failures = scoring.score_all(outputs, scenes, settings.preset.eval_points, scoring.EVAL_SEED)
+        entry = {**scoring.summary(per_scene, failures), "per_scene": per_scene, "failures": failures,
+                 "num_test_scenes": len(scenes), "params": int(adapted.num_params),
+                 "train_seconds": float(adapt_seconds), "epochs": 0, "preset": settings.preset.name,
+                 "run_dir": str(Path("..") / base_dir.name / "runs" / "ssd")}
+        document = {
+            **adapt_identity, "units": scoring.UNITS, "methods": {"ssd": entry},
+            "adaptation": {"adapt_seconds": adapt_seconds, "base_train_seconds": float(base.train_seconds),
+                           "adapt_config": dataclasses.asdict(AdaptConfig()),
+                           "retraining": retraining_entry(retrain_dir, identity)},
+            "eval": {"num_points": settings.preset.eval_points, "seed": scoring.EVAL_SEED,
+                     "fscore_taus": list(scoring.FSCORE_TAUS)},
+            "num_train_scenes": len(split.train.scenes), "num_test_scenes": len(scenes), "figures": [],
+        }
+        common.claim(out_dir, [out_dir / common.METRICS_FILE, out_dir / common.TABLE_FILE])
+        write_json(document, out_dir / common.METRICS_FILE)
+        write_text(render_table(document), out_dir / common.TABLE_FILE)
+    print(render_table(document))
+    return document

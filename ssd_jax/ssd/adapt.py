@@ -1,0 +1,128 @@
+"""A new object without retraining: fit only its object code alpha, the networks frozen.
+
+    adapted = adapt(model, nominal_scene, deformed_scenes=())   # a TrainedModel that knows the object
+
+The trained SSD's force encoder, hyper-network and OD stay as they are; the
+new object gets a code row (started at the mean of the trained codes) and
+only that row is fitted by Adam on the SSD loss over its scenes (the nominal
+one and any deformed ones, every scene in every step, fresh point draws each
+step). ``AdaptConfig.finetune_steps`` optionally follows with steps on every
+parameter over the same scenes, at a small rate. The nominal scene's contact
+patch follows training's rule (``train.trivial_contacts``) at the trained
+patches' size. The adapted model renders the new object like any trained
+one; its ``train_seconds`` is the adaptation's wall time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from ssd_jax.data import DataError, Dataset, Scene
+from ssd_jax.methods import TrainedModel
+from ssd_jax.ssd import model as ssd_model
+from ssd_jax.ssd.config import SSDConfig
+from ssd_jax.ssd.reconstruct import template_of
+from ssd_jax.ssd.train import batch_loss, check_training_set, scene_arrays, trivial_contacts
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptConfig:
+    """Settings of the adaptation."""
+
+    code_steps: int = 300  # Adam steps on the new object's code
+    code_lr: float = 1e-2  # their rate
+    finetune_steps: int = 0  # then Adam steps on every parameter (0: none)
+    finetune_lr: float = 1e-5  # their rate
+    seed: int = 0  # the point draws
+
+    def __post_init__(self):
+        for name in ("code_steps", "finetune_steps"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ValueError(f"AdaptConfig.{name} must be an integer >= 0, got {getattr(self, name)!r}")
+        if not (self.code_lr > 0 and self.finetune_lr > 0):
+            raise ValueError("AdaptConfig: code_lr and finetune_lr must be > 0")
+
+
+def adaptation_set(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[Scene]) -> Dataset:
+    """The new object's scenes as a Dataset, refused (DataError) unless they fit an adaptation."""
+    if not nominal_scene.is_nominal:
+        raise DataError(f"{nominal_scene.label}: adapt needs the new object's nominal scene first")
+    object_id = nominal_scene.object_id
+    if object_id in model.extras["trained_objects"]:
+        raise DataError(f"object {object_id} already has a trained code; adapt is for a new object")
+    for scene in deformed_scenes:
+        if scene.is_nominal or scene.object_id != object_id:
+            raise DataError(f"{scene.label}: the deformed scenes must be object {object_id}'s, not nominal")
+    dataset = Dataset((nominal_scene, *deformed_scenes))
+    check_training_set(dataset)
+    return dataset
+
+
+def with_code_row(params: dict, object_id: int) -> dict:
+    """``params`` with an ``alpha`` row for ``object_id`` (grown if needed), set to the mean trained code."""
+    alpha = params["alpha"]
+    rows = max(alpha.shape[0], object_id + 1)
+    grown = jnp.zeros((rows, alpha.shape[1]), alpha.dtype).at[: alpha.shape[0]].set(alpha)
+    return {**params, "alpha": grown.at[object_id].set(jnp.mean(alpha, axis=0))}
+
+
+@functools.partial(jax.jit, static_argnames=("config", "steps", "learning_rate", "code_only"))
+def _fit(params: dict, batch: dict, key: jax.Array, object_id: jax.Array, config: SSDConfig, steps: int,
+         learning_rate: float, code_only: bool) -> tuple[dict, jax.Array]:
+    """``steps`` Adam steps on the batch's SSD loss: on alpha[object_id] alone, or on every parameter."""
+    optimizer = optax.adam(learning_rate)
+
+    def loss(trainable, step_key):
+        full = ({**params, "alpha": params["alpha"].at[object_id].set(trainable)} if code_only else trainable)
+        return batch_loss(config, full, batch, step_key)[0]
+
+    start = params["alpha"][object_id] if code_only else params
+
+    def step(carry, step_key):
+        trainable, state = carry
+        value, grads = jax.value_and_grad(loss)(trainable, step_key)
+        updates, state = optimizer.update(grads, state)
+        return (optax.apply_updates(trainable, updates), state), value
+
+    (trained, _), losses = jax.lax.scan(step, (start, optimizer.init(start)), jax.random.split(key, steps))
+    fitted = {**params, "alpha": params["alpha"].at[object_id].set(trained)} if code_only else trained
+    return fitted, losses
+
+
+def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[Scene] = (),
+          config: AdaptConfig = AdaptConfig()) -> TrainedModel:
+    """A model that also knows ``nominal_scene``'s object, from its scenes, without retraining."""
+    if model.method != "ssd":
+        raise ValueError(f"adapt is SSD's; got a {model.method!r} model")
+    started = time.perf_counter()
+    dataset = adaptation_set(model, nominal_scene, deformed_scenes)
+    object_id = nominal_scene.object_id
+    trained_patches = model.extras["trivial_contacts"]
+    patch_size = len(next(iter(trained_patches.values()))) if trained_patches else 0
+    patch_rule = dataclasses.replace(model.config, trivial_contact_points=patch_size)
+    patches = {**trained_patches, object_id: trivial_contacts(dataset, patch_rule)[object_id]}
+    batch = {"scenes": scene_arrays(dataset, patches, model.config),
+             "template": jnp.asarray(template_of(model.config).vertices, jnp.float32),
+             "index": jnp.arange(len(dataset), dtype=jnp.int32)}
+    key = jax.random.PRNGKey(config.seed)
+    params = with_code_row(model.params, object_id)
+    if config.code_steps:
+        params, _ = _fit(params, batch, key, jnp.int32(object_id), model.config, config.code_steps,
+                         config.code_lr, True)
+    if config.finetune_steps:
+        params, _ = _fit(params, batch, jax.random.fold_in(key, 1), jnp.int32(object_id), model.config,
+                         config.finetune_steps, config.finetune_lr, False)
+    jax.block_until_ready(params)
+    return dataclasses.replace(
+        model, params=params, num_params=ssd_model.count_params(params)["total"],
+        train_seconds=time.perf_counter() - started, epochs=0,
+        extras={**model.extras, "trivial_contacts": patches,
+                "trained_objects": frozenset({*model.extras["trained_objects"], object_id})})
+
