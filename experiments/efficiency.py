@@ -29,7 +29,7 @@ from pathlib import Path
 
 import jax
 
-from experiments import common, tables
+from experiments import cli, common, tables
 from ssd_jax import methods, sim
 from ssd_jax.io import write_json, write_text
 from ssd_jax.methods import ReconstructionFailure
@@ -193,4 +193,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 
-from experiments import common, paper_numbers, tables
+from experiments import cli, common, paper_numbers, tables
 
 EXPERIMENT = "force_gen"
 SPLITS = paper_numbers.TABLE_II_SPLITS
@@ -60,4 +60,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from experiments import adaptation, common, paper_numbers, tables
+from experiments import adaptation, cli, common, paper_numbers, tables
 from ssd_jax import methods
 
 EXPERIMENT = "object_gen"
@@ -123,4 +123,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments import paper_numbers, tables
+from experiments import cli, paper_numbers, tables
 from experiments.common import EXPERIMENT_PRESETS, RESULTS_ROOT
 from ssd_jax.io import markdown_table, write_text
 
@@ -249,4 +249,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

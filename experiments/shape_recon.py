@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 
-from experiments import common, tables
+from experiments import cli, common, tables
 from ssd_jax import scoring
 
 EXPERIMENT = "shape_recon"
@@ -47,4 +47,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

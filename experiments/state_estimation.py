@@ -39,7 +39,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from experiments import common, force_gen, paper_numbers  # noqa: E402
+from experiments import cli, common, force_gen, paper_numbers  # noqa: E402
 from experiments.figures import METHOD_ORDER  # noqa: E402
 from ssd_jax import methods, scoring, sim, training  # noqa: E402
 from ssd_jax.data import Scene, partial  # noqa: E402
@@ -240,4 +240,4 @@ def run_locked(split, levels: Sequence[str], noise: float, identity: dict, setti
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -21,7 +21,7 @@ import json
 import time
 from pathlib import Path
 
-from experiments import common, force_gen, object_gen, tables
+from experiments import cli, common, force_gen, object_gen, tables
 from ssd_jax import methods, scoring
 from ssd_jax.data import splits
 from ssd_jax.io import markdown_table, write_text
@@ -135,4 +135,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -37,7 +37,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from experiments import common
+from experiments import cli, common
 from ssd_jax import training
 from ssd_jax.data import Dataset, Scene, load
 from ssd_jax.io import write_text
@@ -184,4 +184,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)
