@@ -45,6 +45,31 @@ API (stable; every method builds on it):
     check_run_dir(run_dir, config, resume)      raises where run_training would refuse
     with run_dir_lock(run_dir): ...             the lock run_training holds (re-entrant)
 
+Data parallelism (one process, or several joined by ``ssd_jax.distributed``):
+
+    mesh = data_parallel_mesh(devices)          1-d mesh (axis MESH_AXIS) over ``devices``
+                                                local devices of every process (None: all of
+                                                them); None for one device in one process,
+                                                where everything runs as without a mesh
+    state = put_replicated(state, mesh)         parameters and optimiser state on every device
+    rows = put_device_rows(row_of_device, mesh) arrays (mesh.size, ...) split over the mesh, row j
+                                                on device j (only this process's rows are built)
+    step_fn = make_train_step(loss_fn, optimizer, mesh)
+                                                the step jitted with a replicated state out: the
+                                                loss's batch-sharded arrays make jit insert the
+                                                reductions (gradients summed over the devices)
+    params = to_local(params)                   mesh arrays copied onto this process's first device
+
+    With a mesh, ``run_training`` works as above; the state passed in is
+    replicated (its restore lands on the same devices), and a checkpoint saved
+    on one device count restores on any other (``restore_latest`` puts each
+    leaf where the template's leaf is, never where it was saved from). With
+    several processes, all of them run the loop (orbax writes the checkpoints
+    together), while only the first (``is_primary_process``) holds the lock,
+    writes ``config.json`` and the log and moves unreadable checkpoints aside;
+    the others wait for it at each such point (``sync_processes``). The run
+    directory must be on a file system every process sees.
+
 Run directories (the rules every method's run follows):
 
 * A run is resumed or reused only when ``config.json`` equals the config asked
@@ -96,6 +121,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from ssd_jax.io import write_text
@@ -107,6 +134,7 @@ UNREADABLE_DIR = "unreadable_checkpoints"
 LOCK_FILE = "run.lock"
 CHECKPOINTS_KEPT = 2
 DIFFERENCES_SHOWN = 4  # fields named in a mismatch message; the rest are counted
+MESH_AXIS = "data"  # the data-parallel mesh's one axis: batches are split along it
 
 
 class RunDirectoryError(ValueError):
@@ -131,6 +159,11 @@ class CheckpointFallbackWarning(UserWarning):
 
 class NonFiniteLossError(FloatingPointError):
     """Training produced a NaN/inf loss or parameters; the message names the step and checkpoint."""
+
+
+class DeviceCountError(ValueError):
+    """A device count training cannot use: more devices than a process has, or a batch that does
+    not divide among them; the message names the option and the batch."""
 
 
 @flax.struct.dataclass
@@ -166,8 +199,10 @@ def create_state(params: Any, optimizer: optax.GradientTransformation, seed: int
 def make_train_step(
     loss_fn: Callable[[Any, Any, jax.Array], tuple[jax.Array, dict]],
     optimizer: optax.GradientTransformation,
+    mesh: Mesh | None = None,
 ) -> Callable[[TrainState, Any], tuple[TrainState, dict]]:
-    """One jitted optimiser step ``(state, batch) -> (state, stats)`` with the state donated."""
+    """One jitted optimiser step ``(state, batch) -> (state, stats)`` with the state donated; with a
+    ``mesh``, the new state and the stats come out replicated on it."""
 
     def step(state: TrainState, batch: Any) -> tuple[TrainState, dict]:
         rng, step_rng = jax.random.split(state.rng)
@@ -179,7 +214,115 @@ def make_train_step(
         new_state = TrainState(params=params, opt_state=opt_state, step=state.step + 1, rng=rng)
         return new_state, stats
 
-    return jax.jit(step, donate_argnums=0)
+    if mesh is None:
+        return jax.jit(step, donate_argnums=0)
+    return jax.jit(step, donate_argnums=0, out_shardings=replicated(mesh))
+
+
+# ---------------------------------------------------------------- data parallelism
+
+
+def is_primary_process() -> bool:
+    """Whether this is the first process of the job (the only one, without ``ssd_jax.distributed``)."""
+    return jax.process_index() == 0
+
+
+def sync_processes(name: str) -> None:
+    """Waits until every process of the job reaches the point ``name``; nothing with one process."""
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices(name)
+
+
+def data_parallel_mesh(devices: int | None = None) -> Mesh | None:
+    """The 1-d mesh (axis ``MESH_AXIS``) of the first ``devices`` local devices of every process,
+    process by process; ``devices=None`` takes all local devices. None where that is one device
+    of one process: training then runs exactly as it does without a mesh. Every process of a job
+    must ask for the same count."""
+    local = jax.local_devices()
+    count = len(local) if devices is None else devices
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= len(local):
+        raise DeviceCountError(
+            f"--devices {devices}: this process has {len(local)} local {local[0].platform} device(s); "
+            f"choose from 1 to {len(local)}"
+        )
+    if count == 1 and jax.process_count() == 1:
+        return None
+    chosen = [device for process in range(jax.process_count())
+              for device in [d for d in jax.devices() if d.process_index == process][:count]]
+    return jax.make_mesh((len(chosen),), (MESH_AXIS,), axis_types=(AxisType.Auto,), devices=chosen)
+
+
+def devices_of(mesh: Mesh | None) -> int:
+    """How many devices a step runs on: the mesh's size, 1 without a mesh."""
+    return 1 if mesh is None else int(mesh.size)
+
+
+def check_divides(count: int, mesh: Mesh | None, what: str) -> int:
+    """``count / devices_of(mesh)``: the share of each device; ``DeviceCountError`` naming ``what``
+    (e.g. ``"SSD's batch_size 6"``) where the count does not divide among the devices."""
+    devices = devices_of(mesh)
+    if count % devices:
+        raise DeviceCountError(
+            f"{what} does not divide among the {devices} devices training runs on "
+            f"({jax.process_count()} process(es)); choose a multiple of {devices}, or a --devices "
+            "count that divides it"
+        )
+    return count // devices
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    """Every device of ``mesh`` holds the whole array."""
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def split_rows(mesh: Mesh) -> NamedSharding:
+    """The leading axis split over ``mesh``'s devices, in mesh order."""
+    return NamedSharding(mesh, PartitionSpec(MESH_AXIS))
+
+
+def put_replicated(tree: Any, mesh: Mesh | None) -> Any:
+    """Every leaf of ``tree`` (numpy or single-device arrays, the same in every process) on every
+    device of ``mesh``; ``tree`` itself without a mesh."""
+    if mesh is None:
+        return tree
+    sharding = replicated(mesh)
+
+    def put(leaf):
+        host = np.asarray(leaf)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+def put_device_rows(row_of_device: Callable[[int], Any], mesh: Mesh) -> Any:
+    """A pytree whose leaves are (mesh.size, ...) arrays split over ``mesh``: row j, on the mesh's
+    j-th device, is ``row_of_device(j)`` (a pytree of numpy arrays of the same shapes for every j).
+    Only this process's rows are built, so a process holds nothing of another's data."""
+    mine = {j: jax.tree_util.tree_flatten(row_of_device(j)) for j, device in enumerate(mesh.devices.flat)
+            if device.process_index == jax.process_index()}
+    example, treedef = next(iter(mine.values()))
+    sharding = split_rows(mesh)
+
+    def put(k: int, leaf):
+        def row(index):
+            return np.asarray(mine[index[0].start or 0][0][k])[None]
+
+        return jax.make_array_from_callback((mesh.size, *np.shape(leaf)), sharding, row)
+
+    return jax.tree_util.tree_unflatten(treedef, [put(k, leaf) for k, leaf in enumerate(example)])
+
+
+def to_local(tree: Any) -> Any:
+    """Mesh-replicated arrays copied onto this process's first device (what reconstruction and
+    rendering use); single-device arrays are returned as they are."""
+    device = jax.local_devices()[0]
+
+    def local(leaf):
+        if isinstance(leaf, jax.Array) and len(leaf.sharding.device_set) > 1:
+            return jax.device_put(np.asarray(leaf), device)
+        return leaf
+
+    return jax.tree_util.tree_map(local, tree)
 
 
 def _config_json(config: Any) -> dict:
@@ -247,12 +390,16 @@ def run_dir_lock(run_dir: str | Path) -> Iterator[Path]:
 
     Re-entrant within one thread (a method's ``fit`` and the loop it calls
     both take it); another thread or process gets ``RunLockedError`` at once.
+    In a job of several processes only the first takes it.
     The lock is an ``flock`` on the file, so it ends with its process however
     that ends; the file stays (it holds the last holder's pid and host).
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     lock_path = run_dir / LOCK_FILE
+    if not is_primary_process():  # the job's first process holds the lock for all of its processes
+        yield lock_path
+        return
     key, thread = str(lock_path.resolve()), threading.get_ident()
     with _held_locks_guard:
         reentered = _held_locks.get(key) == thread
@@ -359,8 +506,22 @@ def _restore_step(manager: ocp.CheckpointManager, step: int, run_dir: Path,
             f"{run_dir / CONFIG_FILE} does not match checkpoint step {step} in {manager.directory}: "
             f"{mismatch}; restore the config the run was trained with or train fresh"
         )
-    restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(state_template)))
+    target = ocp.args.StandardRestore(_restore_target(state_template))
+    restored = manager.restore(step, args=ocp.args.Composite(state=target))
     return restored.state, float(meta["train_seconds"])
+
+
+def _restore_target(state_template: TrainState) -> TrainState:
+    """The template as abstract arrays that say where each leaf goes: the template leaf's own
+    devices (a state replicated on a mesh, or one device), this process's first device for an
+    abstract leaf without any; never the devices a checkpoint was saved from, which may not exist
+    here (a checkpoint of 4 devices restores on 1)."""
+    default = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def target(leaf):
+        return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=getattr(leaf, "sharding", None) or default)
+
+    return jax.tree_util.tree_map(target, state_template)
 
 
 def _restore_newest_readable(run_dir: Path, state_template: TrainState) -> Restored | None:
@@ -492,12 +653,15 @@ def check_run_dir(run_dir: str | Path, config: Any, resume: bool = True) -> None
 
 def _prepare_run_dir(run_dir: Path, config_json: dict, resume: bool) -> None:
     """``check_run_dir``, then discards the checkpoints and log when not resuming and writes
-    ``config.json``."""
+    ``config.json`` (the first process, once every process has checked)."""
     check_run_dir(run_dir, config_json, resume)
-    if not resume:
-        shutil.rmtree(run_dir / CHECKPOINT_DIR, ignore_errors=True)
-        (run_dir / LOG_FILE).unlink(missing_ok=True)
-    write_text(json.dumps(config_json, indent=2, sort_keys=True) + "\n", run_dir / CONFIG_FILE)
+    sync_processes(f"checked {run_dir}")
+    if is_primary_process():
+        if not resume:
+            shutil.rmtree(run_dir / CHECKPOINT_DIR, ignore_errors=True)
+            (run_dir / LOG_FILE).unlink(missing_ok=True)
+        write_text(json.dumps(config_json, indent=2, sort_keys=True) + "\n", run_dir / CONFIG_FILE)
+    sync_processes(f"prepared {run_dir}")
 
 
 def run_training(
@@ -536,10 +700,13 @@ def _train_locked(state, step_fn, batches_fn, num_steps: int, run_dir: Path, con
     train_seconds = 0.0
     if resume:
         restored = _restore_newest_readable(run_dir, state)
+        sync_processes(f"restored {run_dir}")
         if restored is not None:
             state, train_seconds = restored.state, restored.train_seconds
-            _set_aside_unreadable(run_dir, restored.unreadable)
-        _trim_log(log_path, int(state.step))
+        if is_primary_process():
+            _set_aside_unreadable(run_dir, () if restored is None else restored.unreadable)
+            _trim_log(log_path, int(state.step))
+        sync_processes(f"resumed {run_dir}")
 
     def epochs_of(step: int) -> float:
         return step / steps_per_epoch if steps_per_epoch else math.nan
@@ -548,7 +715,7 @@ def _train_locked(state, step_fn, batches_fn, num_steps: int, run_dir: Path, con
     manager = _manager(run_dir)
     bar = tqdm(
         total=num_steps, initial=min(start_step, num_steps), desc=description,
-        disable=not progress, dynamic_ncols=True,
+        disable=not (progress and is_primary_process()), dynamic_ncols=True,
     )
     pending: list[tuple[int, dict]] = []  # (step, device stats) since the last flush
     session_start = time.perf_counter()
@@ -570,8 +737,9 @@ def _train_locked(state, step_fn, batches_fn, num_steps: int, run_dir: Path, con
         means = {k: float(np.mean([stats[k] for _, stats in host])) for k in host[0][1]}
         now = seconds_before + time.perf_counter() - session_start
         record = {"step": last_step, "epoch": epochs_of(last_step), "train_seconds": now, **means}
-        with log_path.open("a") as log:
-            log.write(json.dumps(record) + "\n")
+        if is_primary_process():
+            with log_path.open("a") as log:
+                log.write(json.dumps(record) + "\n")
         bar.set_postfix(loss=f"{means['loss']:.4g}", refresh=False)
 
     try:

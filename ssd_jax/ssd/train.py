@@ -6,7 +6,29 @@ of each object's nominal scene (the trivial deformation, zero force at a random
 contact location: the paper, Sec. V-B), needed again to render nominal shapes.
 
     run = train_ssd(dataset, run_dir, config)           # resumes a run found there
+    run = train_ssd(dataset, run_dir, config, devices=4)  # data-parallel on 4 local devices
     run = load_run(run_dir)                             # params + config + patches
+
+Data parallelism (``ssd_jax.training``'s mesh). On one device nothing
+changes. On several, each step's ``batch_size`` scenes are split among the
+devices (each computes the loss of its share; jit sums the gradients), every
+device holds the scene arrays of its process, and the parameters and
+optimiser state are replicated. The batches are the same for every device
+count of one process, so 1, 2 or 4 devices train the same run (to float
+rounding) and a checkpoint of one device count resumes on another. A batch
+that does not divide among the devices is refused (``DeviceCountError``),
+not padded: a padded scene would change the batch mean.
+
+Several processes (``ssd_jax.distributed``): the scenes are split into one
+contiguous range per process (``process_scene_ranges``, balanced by the
+epoch's entries), and each process builds and holds the arrays of its range
+only. Each step's batch is the processes' shares side by side: process p
+draws ``batch_size / processes`` scenes from its own range
+(``slice_batches``: per epoch a permutation of each range's entries, all
+drawn from one generator seeded by (seed, epoch), so with one process it is
+exactly the one-device sampler). The run's ``config.json`` then records
+``processes``: the batches depend on it, so such a run resumes only with as
+many processes, while its checkpoints load anywhere.
 """
 
 from __future__ import annotations
@@ -17,6 +39,7 @@ import hashlib
 import io
 import math
 from pathlib import Path
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -93,23 +116,31 @@ def trivial_contacts(dataset: Dataset, config: SSDConfig) -> dict[int, np.ndarra
     return patches
 
 
-def scene_arrays(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> dict:
-    """Every scene's training arrays, padded to common sizes, as device arrays with a leading scene axis."""
+def scene_rows(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig,
+               rows: range | None = None) -> dict:
+    """The training arrays of the scenes ``rows`` (None: all), numpy, with a leading scene axis,
+    padded to the sizes of the whole dataset (so every process's rows have the same shapes)."""
     scenes = dataset.scenes
-    contacts = [contact_points(s, patches, config.max_contact_points) for s in scenes]
-    contact, contact_mask = pad_contacts(contacts, size=max(len(c) for c in contacts))
-    arrays = {
-        "object_id": np.array([s.object_id for s in scenes], np.int32),
-        "points": pad_rows([s.points for s in scenes]),
-        "closest": pad_rows([s.closest for s in scenes]),
-        "num_points": np.array([len(s.points) for s in scenes], np.int32),
-        "surface": pad_rows([s.surface for s in scenes]),
-        "num_surface": np.array([len(s.surface) for s in scenes], np.int32),
+    chosen = scenes if rows is None else [scenes[k] for k in rows]
+    contacts = [contact_points(s, patches, config.max_contact_points) for s in chosen]
+    contact_size = max(len(contact_points(s, patches, config.max_contact_points)) for s in scenes)
+    contact, contact_mask = pad_contacts(contacts, size=contact_size)
+    return {
+        "object_id": np.array([s.object_id for s in chosen], np.int32),
+        "points": pad_rows([s.points for s in chosen], max(len(s.points) for s in scenes)),
+        "closest": pad_rows([s.closest for s in chosen], max(len(s.closest) for s in scenes)),
+        "num_points": np.array([len(s.points) for s in chosen], np.int32),
+        "surface": pad_rows([s.surface for s in chosen], max(len(s.surface) for s in scenes)),
+        "num_surface": np.array([len(s.surface) for s in chosen], np.int32),
         "contact": contact,
         "contact_mask": contact_mask,
-        "force": np.stack([s.force for s in scenes]).astype(np.float32),
+        "force": np.stack([s.force for s in chosen]).astype(np.float32),
     }
-    return jax.device_put(arrays)
+
+
+def scene_arrays(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> dict:
+    """Every scene's training arrays, padded to common sizes, as device arrays with a leading scene axis."""
+    return jax.device_put(scene_rows(dataset, patches, config))
 
 
 def dataset_fingerprint(dataset: Dataset) -> str:
@@ -157,18 +188,32 @@ def make_optimizer(config: SSDConfig, num_steps: int) -> optax.GradientTransform
     )
 
 
+def gather_scenes(scenes: dict, index: jax.Array) -> dict:
+    """The batch's scenes, (batch_size, ...) per array. One device: ``scenes`` has a leading
+    scene axis and ``index`` is (batch_size,). Data-parallel: ``scenes`` has a leading device
+    axis before it (devices, S, ...), each device's own scene arrays, and ``index`` is (devices,
+    batch_size / devices) rows of them; each device gathers its share from its own arrays, and the
+    shares stay split over the devices, in order."""
+    if index.ndim == 1:
+        return jax.tree_util.tree_map(lambda a: a[index], scenes)
+    shares = jax.vmap(lambda store, rows: jax.tree_util.tree_map(lambda a: a[rows], store))(scenes, index)
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1, *a.shape[2:])), shares)
+
+
 def batch_loss(config: SSDConfig, params, batch: dict, key: jax.Array):
     """(loss, stats) of one step's batch: ``batch`` = {"scenes": scene_arrays(...),
-    "template": (V, 3) template vertices, "index": (batch_size,) int32 scene indices}."""
-    scenes = jax.tree_util.tree_map(lambda a: a[batch["index"]], batch["scenes"])
+    "template": (V, 3) template vertices, "index": (batch_size,) int32 scene indices}, or their
+    data-parallel forms (``gather_scenes``)."""
+    scenes = gather_scenes(batch["scenes"], batch["index"])
     return ssd_loss.loss(params, config, scenes, batch["template"], key)
 
 
 @functools.lru_cache(maxsize=4)
-def train_step(config: SSDConfig, num_steps: int):
-    """The jitted train step of a config and run length, built once per process so repeated runs
-    reuse its compilation."""
-    return training.make_train_step(functools.partial(batch_loss, config), make_optimizer(config, num_steps))
+def train_step(config: SSDConfig, num_steps: int, mesh: jax.sharding.Mesh | None = None):
+    """The jitted train step of a config, run length and device mesh (None: one device), built
+    once per process so repeated runs reuse its compilation."""
+    return training.make_train_step(functools.partial(batch_loss, config), make_optimizer(config, num_steps),
+                                    mesh)
 
 
 def epoch_pool(dataset: Dataset, config: SSDConfig) -> np.ndarray:
@@ -187,16 +232,53 @@ def schedule(pool_size: int, config: SSDConfig) -> tuple[int, int]:
 def batch_indices(step: int, pool: np.ndarray, config: SSDConfig) -> np.ndarray:
     """(batch_size,) int32 scene indices of a step: a fresh permutation of the epoch's pool per
     epoch, a pure function of the step."""
-    steps_per_epoch, _ = schedule(len(pool), config)
+    return slice_batches(step, [pool], config)[0]
+
+
+def slice_batches(step: int, pools: Sequence[np.ndarray], config: SSDConfig) -> list[np.ndarray]:
+    """Each pool's (batch_size / len(pools),) int32 scene indices of a step, a pure function of the
+    step: per epoch, a permutation of each pool (one generator seeded by (seed, epoch) draws them
+    in turn), repeated or cut to the epoch's steps. One pool: ``batch_indices``."""
+    steps_per_epoch, _ = schedule(sum(len(pool) for pool in pools), config)
     epoch, position = divmod(step, steps_per_epoch)
-    order = pool[np.random.default_rng([config.seed, epoch]).permutation(len(pool))]
-    order = np.resize(order, steps_per_epoch * config.batch_size)
-    return order[position * config.batch_size : (position + 1) * config.batch_size].astype(np.int32)
+    share = config.batch_size // len(pools)
+    rng = np.random.default_rng([config.seed, epoch])
+    batches = []
+    for pool in pools:
+        order = np.resize(pool[rng.permutation(len(pool))], steps_per_epoch * share)
+        batches.append(order[position * share : (position + 1) * share].astype(np.int32))
+    return batches
 
 
-def run_record(config: SSDConfig, dataset: Dataset) -> dict:
-    """What ``config.json`` holds: the SSD config and the facts of the training set it needs."""
-    return {
+def process_scene_ranges(pool: np.ndarray, num_scenes: int, processes: int) -> list[range]:
+    """Each process's contiguous range of scene indices, cut where the pool's entries (``pool``:
+    ``epoch_pool``) split most evenly; ``DeviceCountError`` when there are fewer scenes than
+    processes."""
+    if num_scenes < processes:
+        raise training.DeviceCountError(
+            f"{processes} processes need at least as many training scenes; the training set has {num_scenes}")
+    entries = np.cumsum(np.bincount(pool, minlength=num_scenes))
+    cuts = [0]
+    for k in range(1, processes):
+        cut = int(np.searchsorted(entries, entries[-1] * k / processes)) + 1
+        cuts.append(min(max(cut, cuts[-1] + 1), num_scenes - (processes - k)))
+    cuts.append(num_scenes)
+    return [range(start, stop) for start, stop in zip(cuts[:-1], cuts[1:])]
+
+
+def device_index_rows(shares: Sequence[np.ndarray], starts: Sequence[int], owners: Sequence[int]) -> np.ndarray:
+    """(devices, per-device batch) int32 rows of the step's batch: ``shares[p]`` (process p's
+    scene indices) cut into one row per device of p, in mesh order (``owners``: each device's
+    process), as indices into p's own arrays (its range starts at ``starts[p]``)."""
+    per_device = len(shares[0]) // owners.count(owners[0])
+    rows = {p: iter((share - starts[p]).reshape(-1, per_device)) for p, share in enumerate(shares)}
+    return np.stack([next(rows[owner]) for owner in owners]).astype(np.int32)
+
+
+def run_record(config: SSDConfig, dataset: Dataset, processes: int = 1) -> dict:
+    """What ``config.json`` holds: the SSD config and the facts of the training set it needs, and
+    ``processes`` where several share the batches (one process: no such field)."""
+    record = {
         "ssd": dataclasses.asdict(config),
         "num_objects": dataset.num_objects,
         "object_ids": list(dataset.object_ids),
@@ -204,6 +286,7 @@ def run_record(config: SSDConfig, dataset: Dataset) -> dict:
         "epoch_scenes": int(len(epoch_pool(dataset, config))),
         "data": dataset_fingerprint(dataset),
     }
+    return record if processes == 1 else {**record, "processes": processes}
 
 
 def fresh_state(config: SSDConfig, num_objects: int, num_steps: int) -> training.TrainState:
@@ -218,22 +301,28 @@ def train_ssd(
     config: SSDConfig,
     fresh: bool = False,
     progress: bool = True,
+    devices: int | None = None,
 ) -> Run:
-    """Trains SSD on every scene of ``dataset`` into ``run_dir`` (resuming a run found there).
+    """Trains SSD on every scene of ``dataset`` into ``run_dir`` (resuming a run found there), on
+    ``devices`` local devices of each process (None: all; the module docstring, "Data
+    parallelism").
 
     The run directory is locked while it trains, and a run found there is
     resumed only with the same config and data (``ssd_jax.training``, "Run
     directories"); nothing is written into it before that is checked.
     """
     check_training_set(dataset)
+    mesh = training.data_parallel_mesh(devices)
+    training.check_divides(config.batch_size, mesh, f"SSD's batch_size {config.batch_size}")
     run_dir = Path(run_dir)
     with training.run_dir_lock(run_dir):
-        return _train_locked(dataset, run_dir, config, fresh, progress)
+        return _train_locked(dataset, run_dir, config, fresh, progress, mesh)
 
 
-def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: bool, progress: bool) -> Run:
+def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: bool, progress: bool,
+                  mesh: jax.sharding.Mesh | None) -> Run:
     """``train_ssd``'s body, run while the directory's lock is held."""
-    record = run_record(config, dataset)
+    record = run_record(config, dataset, jax.process_count())
     training.check_run_dir(run_dir, record, resume=not fresh)
     num_objects = dataset.num_objects
     patches = trivial_contacts(dataset, config)
@@ -241,28 +330,59 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     steps_per_epoch, num_steps = schedule(len(pool), config)
     state = fresh_state(config, num_objects, num_steps)
     counts = model.count_params(state.params)
-    if progress:
+    if progress and training.is_primary_process():
         print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
     template = template_of(config)
-    data = scene_arrays(dataset, patches, config)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
-    step_fn = train_step(config, num_steps)
+    step_fn = train_step(config, num_steps, mesh)
+    if mesh is None:
+        data = scene_arrays(dataset, patches, config)
 
-    def batches(step: int) -> dict:
-        index = batch_indices(step, pool, config)
-        return {"scenes": data, "template": template_vertices, "index": index}
+        def batches(step: int) -> dict:
+            index = batch_indices(step, pool, config)
+            return {"scenes": data, "template": template_vertices, "index": index}
+    else:
+        state = training.put_replicated(state, mesh)
+        batches = _data_parallel_batches(dataset, patches, config, pool, template_vertices, mesh, progress)
 
-    save_trivial_contacts(patches, run_dir)
+    if training.is_primary_process():
+        save_trivial_contacts(patches, run_dir)
     result = training.run_training(
         state, step_fn, batches, num_steps, run_dir, record,
         steps_per_epoch=steps_per_epoch, checkpoint_every=config.checkpoint_every,
         log_every=config.log_every, resume=not fresh, progress=progress, description="SSD",
     )
     return Run(
-        params=result.state.params, config=config, num_objects=num_objects,
+        params=training.to_local(result.state.params), config=config, num_objects=num_objects,
         object_ids=dataset.object_ids, trivial_contacts=patches, train_seconds=result.train_seconds, steps=result.steps,
         epochs=result.epochs, run_dir=run_dir,
     )
+
+
+def _data_parallel_batches(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig,
+                           pool: np.ndarray, template_vertices: jax.Array, mesh: jax.sharding.Mesh,
+                           progress: bool):
+    """The step -> batch function of a mesh: this process's range of scenes on each of its
+    devices, the template replicated, and each step's indices split over the devices."""
+    processes, me = jax.process_count(), jax.process_index()
+    ranges = process_scene_ranges(pool, len(dataset), processes)
+    pools = [pool[(pool >= r.start) & (pool < r.stop)] for r in ranges]
+    longest = max(len(r) for r in ranges)
+    mine = {name: np.concatenate([array, np.zeros((longest - len(array), *array.shape[1:]), array.dtype)])
+            for name, array in scene_rows(dataset, patches, config, ranges[me]).items()}
+    if progress and processes > 1:
+        print(f"process {me} of {processes}: scenes {ranges[me].start} to {ranges[me].stop - 1} "
+              f"({len(ranges[me])} of {len(dataset)}) on {len(jax.local_devices())} device(s)", flush=True)
+    data = training.put_device_rows(lambda device: mine, mesh)
+    template = training.put_replicated(template_vertices, mesh)
+    owners = [device.process_index for device in mesh.devices.flat]
+    starts = [r.start for r in ranges]
+
+    def batches(step: int) -> dict:
+        rows = device_index_rows(slice_batches(step, pools, config), starts, owners)
+        return {"scenes": data, "template": template, "index": training.put_device_rows(lambda j: rows[j], mesh)}
+
+    return batches
 
 
 def save_trivial_contacts(patches: dict[int, np.ndarray], run_dir: Path) -> None:
