@@ -28,9 +28,9 @@ PRESETS = tuple(configs.PRESETS)
 
 
 def fit(train: Dataset, out_dir: str | Path, preset: str | NearestConfig = "cpu", seed: int = 0,
-        fresh: bool = False, progress: bool = True) -> TrainedModel:
+        fresh: bool = False, progress: bool = True, devices: int | None = None) -> TrainedModel:
     """Builds the lookup's library of ``train`` in ``out_dir`` (always anew: it takes a second)."""
-    del fresh, progress  # nothing to resume, nothing long enough for a progress bar
+    del fresh, progress, devices  # nothing to resume or show progress of, no training to split among devices
     config = preset if isinstance(preset, NearestConfig) else configs.preset(preset, seed=seed)
     return fit_library(train, out_dir, config)
 

@@ -1,6 +1,7 @@
 """The Shape-Space Deformer, as the method contract of ``ssd_jax.methods`` asks.
 
     model = fit(train, out_dir, preset="cpu", seed=0)     # resumes a run in out_dir
+    model = fit(train, out_dir, devices=4)                # each batch split among 4 local devices
     model = load(out_dir)                                 # a trained run, without its data
     meshes = reconstruct(model, test.scenes)              # one watertight mesh per scene
     mesh = render(model, object_id, contact, force)
@@ -36,14 +37,17 @@ def fit(
     seed: int = 0,
     fresh: bool = False,
     progress: bool = True,
+    devices: int | None = None,
 ) -> TrainedModel:
     """Trains SSD on ``train`` into ``out_dir``: a preset name (with ``seed``) or an SSDConfig.
 
     A finished run in ``out_dir`` with the same config and data is reused, an
-    unfinished one resumed; ``fresh`` starts over.
+    unfinished one resumed; ``fresh`` starts over. ``devices``: local devices
+    each step's batch is split among (None: all; ``ssd_jax.ssd.train``, "Data
+    parallelism").
     """
     config = preset if isinstance(preset, SSDConfig) else configs.preset(preset, seed=seed)
-    return trained_model(train_ssd(train, out_dir, config, fresh=fresh, progress=progress))
+    return trained_model(train_ssd(train, out_dir, config, fresh=fresh, progress=progress, devices=devices))
 
 
 def load(run_dir: str | Path) -> TrainedModel:

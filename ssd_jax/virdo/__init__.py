@@ -35,16 +35,19 @@ def fit(
     seed: int = 0,
     fresh: bool = False,
     progress: bool = True,
+    devices: int | None = None,
 ) -> TrainedModel:
     """Trains VIRDO on ``train`` (pretraining, then the main stage) into ``out_dir``.
 
     ``preset`` names a preset (``configs.preset(preset, seed=seed)``) or is a
     VirdoConfig, whose own seed is used (``seed`` is then not read). A
     finished run in ``out_dir`` with the same settings and scenes is reused,
-    an unfinished one resumed; ``fresh`` starts over.
+    an unfinished one resumed; ``fresh`` starts over. ``devices``: local
+    devices each step's query points are split among (None: all;
+    ``ssd_jax.virdo.train``, "Data parallelism").
     """
     config = preset if isinstance(preset, VirdoConfig) else configs.preset(preset, seed=seed)
-    return _train.fit(train, out_dir, config, fresh=fresh, progress=progress)
+    return _train.fit(train, out_dir, config, fresh=fresh, progress=progress, devices=devices)
 
 
 def load(run_dir: str | Path) -> TrainedModel:

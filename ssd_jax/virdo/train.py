@@ -25,6 +25,21 @@ folder and it is reused there), and any change to what stage 1 reads makes
 both stages new runs. ``out_dir/virdo_run.json``, written when both stages
 are done, holds the whole config, the trained object ids and the run's facts,
 so that ``load(out_dir)`` reads the run back without its dataset.
+
+Data parallelism (``fit(..., devices=N)``, ``ssd_jax.training``'s mesh).
+VIRDO's step is one scene, as its code's, so what is split among the devices
+is the step's query points (``points_per_step``, or every point of the scene
+with ``points_per_step=None``): each device evaluates the networks on its
+share, and jit gathers what the whole-scene terms need (the correspondence
+Chamfer) and sums the gradients. The batches, and so the run, are the same
+for every device count (to float rounding); on one device nothing changes.
+A ``points_per_step`` that does not divide among the devices is refused
+(``DeviceCountError``); with every point, the scenes' padded rows are padded
+further to a multiple of the device count (masked rows, which no term
+counts). Every device, and every process of a multi-process job, holds all
+of the stage's scenes (they are few: one object's nominal and deformed
+shapes). With several processes, the first writes the files besides the
+checkpoints (``validation.jsonl``, ``early_stop.json``, ``virdo_run.json``).
 """
 
 from __future__ import annotations
@@ -36,6 +51,7 @@ import json
 from pathlib import Path
 from typing import Callable, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -47,7 +63,7 @@ from ssd_jax.io import write_json
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.virdo import model
 from ssd_jax.virdo.config import RenderConfig, VirdoConfig, from_dict, to_dict
-from ssd_jax.virdo.data import pack, scene_batch
+from ssd_jax.virdo.data import PackedScenes, SceneBatch, pack, scene_batch
 from ssd_jax.virdo.loss import main_loss, pretrain_loss
 from ssd_jax.virdo.reconstruct import render_nominal
 
@@ -132,46 +148,83 @@ def validation_chamfer(params: model.Params, config: VirdoConfig,
     return values
 
 
+def split_points(scene: SceneBatch, mesh: jax.sharding.Mesh | None) -> SceneBatch:
+    """The step's query points (points, sdf, normals, mask: (N, ...)) split among the devices of
+    ``mesh``, N / devices each; ``scene`` itself without a mesh."""
+    if mesh is None:
+        return scene
+    split = lambda array: jax.lax.with_sharding_constraint(array, training.split_rows(mesh))  # noqa: E731
+    return scene.replace(points=split(scene.points), sdf=split(scene.sdf), normals=split(scene.normals),
+                         mask=split(scene.mask))
+
+
+def pad_points(packed: PackedScenes, mesh: jax.sharding.Mesh | None, points_per_step: int | None,
+               what: str) -> PackedScenes:
+    """``packed`` ready for a step on ``mesh``: its point rows padded (masked) to a multiple of the
+    devices where the step takes every row, or ``DeviceCountError`` naming ``what`` (the config
+    field) where ``points_per_step`` rows do not divide among them."""
+    rows = packed.points.shape[1]
+    if points_per_step is not None and points_per_step < rows:
+        training.check_divides(points_per_step, mesh, f"VIRDO's {what} {points_per_step}")
+        return packed
+    padding = -rows % training.devices_of(mesh)
+    if padding == 0:
+        return packed
+    pad = lambda array: jnp.pad(array, [(0, 0), (0, padding)] + [(0, 0)] * (array.ndim - 2))  # noqa: E731
+    return packed.replace(points=pad(packed.points), sdf=pad(packed.sdf), normals=pad(packed.normals),
+                          mask=pad(packed.mask))
+
+
+def scene_index(step: int, per_epoch: int, mesh: jax.sharding.Mesh | None) -> jax.Array:
+    """The int32 scene row of a step: scenes in order, one per step (replicated on a mesh)."""
+    if mesh is None:
+        return jnp.int32(step % per_epoch)
+    return training.put_replicated(np.int32(step % per_epoch), mesh)
+
+
 @functools.lru_cache(maxsize=4)
-def pretrain_step(config: VirdoConfig):
-    """(jitted step, optimiser) of stage 1; the step's batch is {"data": pack(nominal
-    scenes), "index": int32 scene row} and its trainable pytree the PRETRAIN_PARTS."""
+def pretrain_step(config: VirdoConfig, mesh: jax.sharding.Mesh | None = None):
+    """(jitted step, optimiser) of stage 1 on ``mesh`` (None: one device); the step's batch is
+    {"data": pack(nominal scenes), "index": int32 scene row} and its trainable pytree the
+    PRETRAIN_PARTS."""
     optimizer = optax.adam(config.pretrain.lr)
 
     def loss_fn(trainable, batch, rng):
         scene = scene_batch(batch["data"], None, batch["index"], rng,
                             config.pretrain.points_per_step)
-        return pretrain_loss(trainable, {}, scene, config)
+        return pretrain_loss(trainable, {}, split_points(scene, mesh), config)
 
-    return training.make_train_step(loss_fn, optimizer), optimizer
+    return training.make_train_step(loss_fn, optimizer, mesh), optimizer
 
 
 @functools.lru_cache(maxsize=4)
-def main_step(config: VirdoConfig):
-    """(jitted step, optimiser) of stage 2; the step's batch is {"data": pack(deformed
-    scenes, nominal rows), "nominal": pack(nominal scenes), "frozen": the trained
-    PRETRAIN_PARTS, "index": int32 scene row} and its trainable pytree the MAIN_PARTS."""
+def main_step(config: VirdoConfig, mesh: jax.sharding.Mesh | None = None):
+    """(jitted step, optimiser) of stage 2 on ``mesh`` (None: one device); the step's batch is
+    {"data": pack(deformed scenes, nominal rows), "nominal": pack(nominal scenes), "frozen": the
+    trained PRETRAIN_PARTS, "index": int32 scene row} and its trainable pytree the MAIN_PARTS."""
     optimizer = optax.adam(config.main.lr)
 
     def loss_fn(trainable, batch, rng):
         scene = scene_batch(batch["data"], batch["nominal"], batch["index"], rng,
                             config.main.points_per_step)
-        return main_loss(trainable, batch["frozen"], scene, config)
+        return main_loss(trainable, batch["frozen"], split_points(scene, mesh), config)
 
-    return training.make_train_step(loss_fn, optimizer), optimizer
+    return training.make_train_step(loss_fn, optimizer, mesh), optimizer
 
 
 def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run_dir: Path,
-              fresh: bool, progress: bool):
+              fresh: bool, progress: bool, mesh: jax.sharding.Mesh | None):
     """Stage 1; returns (trained {'object_codes', 'object_net'}, record, train seconds, epochs)."""
     stage = config.pretrain
-    packed = pack(nominal_scenes)
+    packed = pad_points(pack(nominal_scenes), mesh, stage.points_per_step, "pretrain.points_per_step")
     per_epoch = packed.num_scenes
-    step_fn, optimizer = pretrain_step(config)
+    packed = training.put_replicated(packed, mesh)
+    step_fn, optimizer = pretrain_step(config, mesh)
     state = training.create_state({k: params[k] for k in PRETRAIN_PARTS}, optimizer, config.seed)
+    state = training.put_replicated(state, mesh)
     record = pretrain_record(config, scenes_fingerprint(nominal_scenes), num_objects)
     stop_path = run_dir / EARLY_STOP_FILE
-    if fresh:
+    if fresh and training.is_primary_process():
         stop_path.unlink(missing_ok=True)
     total_epochs = stage.epochs
     if stop_path.exists():  # a run that stopped early stays stopped
@@ -183,7 +236,7 @@ def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run
         if check_every is not None:
             target = min(total_epochs, epochs_done + check_every)
         result = training.run_training(
-            state, step_fn, lambda step: {"data": packed, "index": jnp.int32(step % per_epoch)},
+            state, step_fn, lambda step: {"data": packed, "index": scene_index(step, per_epoch, mesh)},
             target * per_epoch, run_dir, record, steps_per_epoch=per_epoch,
             checkpoint_every=stage.checkpoint_every, log_every=stage.log_every * per_epoch,
             resume=not (fresh and epochs_done == 0), progress=progress,
@@ -193,58 +246,66 @@ def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run
         epochs_done = result.steps // per_epoch
         if epochs_done >= total_epochs or check_every is None:
             break
-        cds = validation_chamfer({**params, **state.params}, config, nominal_scenes)
-        with (run_dir / "validation.jsonl").open("a") as log:
-            log.write(json.dumps({"epoch": epochs_done, "chamfer_sum": cds}) + "\n")
+        cds = validation_chamfer({**params, **training.to_local(state.params)}, config, nominal_scenes)
+        if training.is_primary_process():
+            with (run_dir / "validation.jsonl").open("a") as log:
+                log.write(json.dumps({"epoch": epochs_done, "chamfer_sum": cds}) + "\n")
         if float(np.mean(cds)) < stage.stop_chamfer:
-            stop_path.write_text(json.dumps({"epochs": epochs_done, "chamfer_sum": cds}) + "\n")
+            if training.is_primary_process():
+                stop_path.write_text(json.dumps({"epochs": epochs_done, "chamfer_sum": cds}) + "\n")
             break
-    return state.params, record, result.train_seconds, epochs_done
+    return training.to_local(state.params), record, result.train_seconds, epochs_done
 
 
 def _main_train(config: VirdoConfig, params, pretrain_identity: str, nominal_scenes,
-                deformed_scenes, run_dir: Path, fresh: bool, progress: bool):
+                deformed_scenes, run_dir: Path, fresh: bool, progress: bool, mesh: jax.sharding.Mesh | None):
     """Stage 2; returns (trained {'force_net', 'deform_net'}, record, train seconds, epochs)."""
     stage = config.main
     row_of_object = {s.object_id: i for i, s in enumerate(nominal_scenes)}
-    nominal = pack(nominal_scenes)
-    packed = pack(deformed_scenes, [row_of_object[s.object_id] for s in deformed_scenes])
+    nominal = training.put_replicated(pack(nominal_scenes), mesh)
+    packed = pad_points(pack(deformed_scenes, [row_of_object[s.object_id] for s in deformed_scenes]), mesh,
+                        stage.points_per_step, "main.points_per_step")
     per_epoch = packed.num_scenes
-    frozen = {k: params[k] for k in PRETRAIN_PARTS}
-    step_fn, optimizer = main_step(config)
+    packed = training.put_replicated(packed, mesh)
+    frozen = training.put_replicated({k: params[k] for k in PRETRAIN_PARTS}, mesh)
+    step_fn, optimizer = main_step(config, mesh)
     state = training.create_state({k: params[k] for k in MAIN_PARTS}, optimizer, config.seed + 1)
+    state = training.put_replicated(state, mesh)
     record = main_record(config, pretrain_identity, scenes_fingerprint(deformed_scenes))
     result = training.run_training(
         state, step_fn,
         lambda step: {"data": packed, "nominal": nominal, "frozen": frozen,
-                      "index": jnp.int32(step % per_epoch)},
+                      "index": scene_index(step, per_epoch, mesh)},
         stage.epochs * per_epoch, run_dir, record, steps_per_epoch=per_epoch,
         checkpoint_every=stage.checkpoint_every, log_every=stage.log_every * per_epoch,
         resume=not fresh, progress=progress, description="virdo main",
     )
-    return result.state.params, record, result.train_seconds, result.steps // per_epoch
+    return training.to_local(result.state.params), record, result.train_seconds, result.steps // per_epoch
 
 
 def fit(train: Dataset, out_dir: str | Path, config: VirdoConfig, fresh: bool = False,
-        progress: bool = True) -> TrainedModel:
+        progress: bool = True, devices: int | None = None) -> TrainedModel:
     """Both stages on ``train``; resumes (or reuses) the runs in ``out_dir`` unless ``fresh``.
 
     With no deformed scene, or ``config.main.epochs == 0``, stage 2 is skipped
     and the force and deformation networks keep their initial values.
     ``out_dir`` is locked while it trains (``ssd_jax.training.run_dir_lock``).
+    ``devices``: local devices each step's query points are split among (None:
+    all; the module docstring, "Data parallelism").
     """
     check_training_set(train)
+    mesh = training.data_parallel_mesh(devices)
     out_dir = Path(out_dir)
     with training.run_dir_lock(out_dir):
-        return _fit_locked(train, out_dir, config, fresh, progress)
+        return _fit_locked(train, out_dir, config, fresh, progress, mesh)
 
 
 def _fit_locked(train: Dataset, out_dir: Path, config: VirdoConfig, fresh: bool,
-                progress: bool) -> TrainedModel:
+                progress: bool, mesh: jax.sharding.Mesh | None) -> TrainedModel:
     """``fit``'s body, run while the directory's lock is held."""
     num_objects = train.num_objects
     counts = model.parameter_counts(config, num_objects)
-    if progress:
+    if progress and training.is_primary_process():
         print(
             "VIRDO parameters: "
             + ", ".join(f"{part} {count:,}" for part, count in counts.items() if part != "total")
@@ -254,14 +315,14 @@ def _fit_locked(train: Dataset, out_dir: Path, config: VirdoConfig, fresh: bool,
     nominal_scenes = [s for s in train.scenes if s.is_nominal]
     deformed_scenes = [s for s in train.scenes if not s.is_nominal]
     shape_params, pretrain, pretrain_seconds, pretrain_epochs = _pretrain(
-        config, params, nominal_scenes, num_objects, out_dir / PRETRAIN_DIR, fresh, progress
+        config, params, nominal_scenes, num_objects, out_dir / PRETRAIN_DIR, fresh, progress, mesh
     )
     params = {**params, **shape_params}
     main_identity, main_seconds, main_epochs = None, 0.0, 0
     if deformed_scenes and config.main.epochs > 0:
         main_params, main, main_seconds, main_epochs = _main_train(
             config, params, pretrain["identity"], nominal_scenes, deformed_scenes,
-            out_dir / MAIN_DIR, fresh, progress,
+            out_dir / MAIN_DIR, fresh, progress, mesh,
         )
         params = {**params, **main_params}
         main_identity = main["identity"]
@@ -277,7 +338,8 @@ def _fit_locked(train: Dataset, out_dir: Path, config: VirdoConfig, fresh: bool,
         "pretrain_seconds": pretrain_seconds,
         "main_seconds": main_seconds,
     }
-    write_json(summary, out_dir / RUN_FILE)
+    if training.is_primary_process():
+        write_json(summary, out_dir / RUN_FILE)
     return trained_model(params, config, summary, out_dir)
 
 
