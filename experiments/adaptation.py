@@ -1,7 +1,8 @@
 """A new object without retraining (``python -m experiments.object_gen --k K --adapt``), beside retraining.
 
-SSD is trained once on every scene of the *other* objects (the base run,
-``results/object_gen/adapt_base[_target<T>]/runs/ssd``, reused by every k).
+SSD is trained once on every scene of the *other* objects (the base run, in
+``adapt_base[_target<T>]/runs/ssd`` beside the retrained run's folder:
+``results/object_gen/adapt_base/`` for the paper's target, reused by every k).
 For split k (``object_gen``'s: the target's nominal shape plus k of its
 deformations in training), ``ssd_jax.ssd.adapt`` fits only the target's code
 to those k + 1 scenes, the networks frozen, and the adapted model
@@ -10,7 +11,7 @@ reconstructs the split's test scenes. Retraining is the ordinary
 ``results/object_gen/<stem>``, read when it is there and of the same run):
 its CD and training time stand beside the adaptation's CD and seconds.
 
-Writes ``<stem>_adapt[_target<T>]/`` (metrics.json in the harness's schema,
+Writes ``<retrained folder>_adapt/`` beside it (metrics.json in the harness's schema,
 the adapted SSD as method ``ssd``, plus ``adaptation``: its seconds, the base
 run's training seconds and the retraining entry; and table.md).
 """
@@ -48,14 +49,16 @@ def render_table(document: dict) -> str:
     """table.md: the adaptation's CD and seconds beside retraining's."""
     adapted, facts = document["methods"]["ssd"], document["adaptation"]
     retrain, config = facts["retraining"], facts["adapt_config"]
-    cells = [f"{document['options']['k']}", f"{adapted['cd_mean']:.4f} ± {adapted['cd_std']:.4f}",
-             f"{facts['adapt_seconds']:.1f} s"]
+    scored = lambda entry: (f"{entry['cd_mean']:.4f} ± {entry['cd_std']:.4f}"  # noqa: E731
+                            if entry["cd_mean"] is not None else "all failed")
+    cells = [f"{document['options']['k']}", scored(adapted), f"{facts['adapt_seconds']:.1f} s"]
     if retrain is None:
         cells += ["not run", "-", "-"]
     else:
-        cells += [f"{retrain['cd_mean']:.4f} ± {retrain['cd_std']:.4f}", f"{retrain['train_seconds']:.0f} s",
-                  f"{adapted['cd_mean'] / retrain['cd_mean']:.2f}x CD in "
-                  f"{100 * facts['adapt_seconds'] / retrain['train_seconds']:.1f} % of the time"]
+        ratio = (f"{adapted['cd_mean'] / retrain['cd_mean']:.2f}x CD"
+                 if adapted["cd_mean"] is not None and retrain["cd_mean"] else "-")
+        cells += [scored(retrain), f"{retrain['train_seconds']:.0f} s",
+                  f"{ratio} in {100 * facts['adapt_seconds'] / retrain['train_seconds']:.1f} % of the time"]
     header = ["k", "adapted CD x 1e3", "adaptation", "retrained CD x 1e3", "retraining", "adapted / retrained"]
     return (f"# A new object without retraining: target {document['options']['target']}, k = "
             f"{document['options']['k']}\n\nSSD trained once without the target (base run: "
@@ -98,8 +101,9 @@ def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dat
                      "fscore_taus": list(scoring.FSCORE_TAUS)},
             "num_train_scenes": len(split.train.scenes), "num_test_scenes": len(scenes), "figures": [],
         }
+        table = render_table(document)
         common.claim(out_dir, [out_dir / common.METRICS_FILE, out_dir / common.TABLE_FILE])
         write_json(document, out_dir / common.METRICS_FILE)
-        write_text(render_table(document), out_dir / common.TABLE_FILE)
-    print(render_table(document))
+        write_text(table, out_dir / common.TABLE_FILE)
+    print(table)
     return document

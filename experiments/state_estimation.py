@@ -224,7 +224,9 @@ def run_locked(split, levels: Sequence[str], noise: float, identity: dict, setti
             common.claim(out_dir, [path])
             write_figure(path, scenes[index], level, observed[level][index],
                          {name: estimates[name][level][index] for name in estimates}, metrics)
-            figures.append(str(path.relative_to(out_dir)))
+            figures.append(path)
+    common.remove_stale(out_dir, out_dir / "figures", figures)  # figures of an earlier run of the folder
+    figures = [str(path.relative_to(out_dir)) for path in figures]
     document = {
         **identity, "visibility_levels": list(levels), "noise_std": noise, "units": scoring.UNITS,
         "methods": {name: metrics[name] for name in common.METHODS if name in metrics},

@@ -65,12 +65,14 @@ def adaptation_set(model: TrainedModel, nominal_scene: Scene, deformed_scenes: S
     return dataset
 
 
-def with_code_row(params: dict, object_id: int) -> dict:
-    """``params`` with an ``alpha`` row for ``object_id`` (grown if needed), set to the mean trained code."""
+def with_code_row(params: dict, object_id: int, trained_objects) -> dict:
+    """``params`` with an ``alpha`` row for ``object_id`` (grown if needed), set to the mean of the
+    ``trained_objects``' codes (rows of objects never trained keep their initial values and stay out)."""
     alpha = params["alpha"]
     rows = max(alpha.shape[0], object_id + 1)
     grown = jnp.zeros((rows, alpha.shape[1]), alpha.dtype).at[: alpha.shape[0]].set(alpha)
-    return {**params, "alpha": grown.at[object_id].set(jnp.mean(alpha, axis=0))}
+    start = jnp.mean(alpha[jnp.asarray(sorted(trained_objects), jnp.int32)], axis=0)
+    return {**params, "alpha": grown.at[object_id].set(start)}
 
 
 @functools.partial(jax.jit, static_argnames=("config", "steps", "learning_rate", "code_only"))
@@ -112,7 +114,7 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
              "template": jnp.asarray(template_of(model.config).vertices, jnp.float32),
              "index": jnp.arange(len(dataset), dtype=jnp.int32)}
     key = jax.random.PRNGKey(config.seed)
-    params = with_code_row(model.params, object_id)
+    params = with_code_row(model.params, object_id, model.extras["trained_objects"])
     if config.code_steps:
         params, _ = _fit(params, batch, key, jnp.int32(object_id), model.config, config.code_steps,
                          config.code_lr, True)

@@ -1,4 +1,4 @@
-"""Partial observations: the z-buffer against a brute-force ray-cast reference, levels and determinism."""
+"""Partial observations: hidden point removal against a brute-force ray-cast reference, levels, determinism."""
 
 import numpy as np
 import pytest
