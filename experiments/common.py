@@ -5,7 +5,8 @@ looks; everything else is here:
 
 * ``add_common_options`` / ``settings_from_args``: the options of DESIGN.md
   ("Experiments"): ``--method <name>|all``, ``--preset paper|cpu|smoke``,
-  ``--data PATH``, ``--out DIR``, ``--seed``, ``--fresh``.
+  ``--data PATH``, ``--out DIR``, ``--seed``, ``--fresh``, ``--devices N``
+  (local devices each training step is split among; default: all).
 * ``ExperimentPreset``: what a preset means to the harness (which simulator
   data is the default, how many forces a split withholds, how many points
   the metric samples). The training budget itself is the method's preset of
@@ -111,6 +112,18 @@ class Settings:
     seed: int
     fresh: bool
     progress: bool
+    devices: int | None = None  # local devices training is split among; None: all of them
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def add_common_options(parser: argparse.ArgumentParser) -> None:
@@ -128,6 +141,8 @@ def add_common_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fresh", action="store_true",
                         help="retrain from scratch instead of reusing or resuming a checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--devices", type=positive_int, default=None, metavar="N",
+                        help="local devices each training step is split among (default: all)")
 
 
 def settings_from_args(args: argparse.Namespace, resolve_data: bool = True) -> Settings:
@@ -148,6 +163,7 @@ def settings_from_args(args: argparse.Namespace, resolve_data: bool = True) -> S
         seed=args.seed,
         fresh=args.fresh,
         progress=not args.quiet,
+        devices=args.devices,
     )
 
 
@@ -302,10 +318,12 @@ def check_output_folder(out_dir: Path, identity: dict, method_names: Sequence[st
 
 
 def fit_method(module, split, settings: Settings, run_dir: Path) -> tuple[TrainedModel, float]:
-    """(trained model, wall seconds): ``fit`` on the split's train scenes into ``run_dir``."""
+    """(trained model, wall seconds): ``fit`` on the split's train scenes into ``run_dir`` (on
+    ``settings.devices`` devices where given, else the method's default: all)."""
     started = time.perf_counter()
+    devices = {} if settings.devices is None else {"devices": settings.devices}
     model = module.fit(split.train, run_dir, preset=settings.preset.name, seed=settings.seed,
-                       fresh=settings.fresh, progress=settings.progress)
+                       fresh=settings.fresh, progress=settings.progress, **devices)
     return model, time.perf_counter() - started
 
 

@@ -1,7 +1,8 @@
 """Command line of every registered method: train on a split, render a shape, evaluate a run.
 
     python -m ssd_jax [--debug] train --method ssd|virdo|nearest --data PATH --split NAME --out RUN
-                                      [--preset cpu] [--option k=v ...] [--seed N] [--fresh]
+                                      [--preset cpu] [--option k=v ...] [--seed N] [--fresh] [--devices N]
+                                      [--coordinator-address HOST:PORT --num-processes N --process-id I]
     python -m ssd_jax [--debug] render --run RUN --object I --force FX,FY,FZ [--contact FILE] --out mesh.ply
     python -m ssd_jax [--debug] evaluate --run RUN [--points N]
     python -m ssd_jax [--debug] estimate --run RUN --object I --force FX FY FZ --points observed.ply --out mesh.ply
@@ -54,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax import methods, scoring
+from ssd_jax import distributed, methods, scoring
 from ssd_jax.io import export_mesh, read_json, write_json
 from ssd_jax.viewer import command_view
 
@@ -68,6 +69,7 @@ SEED_LIMIT = 2**31  # seeds 0 <= N < 2^31: every method's PRNG keys (seed and se
 MAX_EVAL_POINTS = 1_000_000  # points per mesh evaluate may draw (100x the tables' 10,000)
 MAX_CONTACT_FILE_BYTES = 16 * 2**20  # a contact file larger than this is refused before it is read
 MAX_CONTACT_POINTS = 100_000
+MAX_DEVICES = 65_536  # --devices N: at most this many local devices
 MAX_OBSERVED_FILE_BYTES = 256 * 2**20  # an observed cloud larger than this is refused before it is read
 SHAPE_REACH_WARNING = 0.1  # a rendered shape reaching this far past the frame [-1, 1]^3 is warned about
 
@@ -261,9 +263,12 @@ def _naming_invalid_json(run_dir: Path, call):
 
 
 def command_train(args: argparse.Namespace) -> None:
-    """``train``: fit the method on the split's training set, then record the run in cli.json."""
+    """``train``: fit the method on the split's training set, then record the run in cli.json (in a
+    multi-process job, ``ssd_jax.distributed``, every process trains and the first records)."""
+    from ssd_jax import training
     from ssd_jax.data import splits
 
+    distributed.initialize(distributed.settings_from_args(args))
     method = methods.get(args.method)
     if args.preset not in method.PRESETS:
         refuse(f"--preset {args.preset!r}: method {args.method} has presets {', '.join(method.PRESETS)}")
@@ -277,7 +282,9 @@ def command_train(args: argparse.Namespace) -> None:
                f"set of {data_path} (no nominal scene?); they would be answered by untrained codes")
     out = Path(args.out)
     model = _naming_invalid_json(out, lambda: method.fit(split.train, out, preset=args.preset, seed=args.seed,
-                                                          fresh=args.fresh))
+                                                          fresh=args.fresh, devices=args.devices))
+    if not training.is_primary_process():
+        return
     write_json({"method": args.method, "data": data_path, "data_fingerprint": data_fingerprint(dataset),
                 "split": args.split, "options": options, "training_range": methods.training_range(split.train)},
                out / CLI_FILE)
@@ -464,6 +471,9 @@ def main(argv: list[str] | None = None) -> None:
     train.add_argument("--preset", default="cpu", help="training budget: paper, cpu or smoke")
     train.add_argument("--seed", type=_bounded_int(0, SEED_LIMIT - 1), default=0, help="0 <= N < 2^31")
     train.add_argument("--fresh", action="store_true", help="discard a run found in --out")
+    train.add_argument("--devices", type=_bounded_int(1, MAX_DEVICES), default=None, metavar="N",
+                       help="local devices each step is split among (default: all of this process's)")
+    distributed.add_options(train)
     train.set_defaults(handler=command_train)
 
     render = commands.add_parser("render", help="render a mesh of an object under a force")

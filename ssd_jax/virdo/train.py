@@ -34,9 +34,9 @@ share, and jit gathers what the whole-scene terms need (the correspondence
 Chamfer) and sums the gradients. The batches, and so the run, are the same
 for every device count (to float rounding); on one device nothing changes.
 A ``points_per_step`` that does not divide among the devices is refused
-(``DeviceCountError``); with every point, the scenes' padded rows are padded
-further to a multiple of the device count (masked rows, which no term
-counts). Every device, and every process of a multi-process job, holds all
+(``DeviceCountError``) before anything is built; with every point, the
+scenes' padded rows are padded further to a multiple of the device count
+(masked rows, which no term counts). Every device, and every process of a multi-process job, holds all
 of the stage's scenes (they are few: one object's nominal and deformed
 shapes). With several processes, the first writes the files besides the
 checkpoints (``validation.jsonl``, ``early_stop.json``, ``virdo_run.json``).
@@ -158,14 +158,21 @@ def split_points(scene: SceneBatch, mesh: jax.sharding.Mesh | None) -> SceneBatc
                          mask=split(scene.mask))
 
 
-def pad_points(packed: PackedScenes, mesh: jax.sharding.Mesh | None, points_per_step: int | None,
-               what: str) -> PackedScenes:
-    """``packed`` ready for a step on ``mesh``: its point rows padded (masked) to a multiple of the
-    devices where the step takes every row, or ``DeviceCountError`` naming ``what`` (the config
-    field) where ``points_per_step`` rows do not divide among them."""
+def check_point_split(config: VirdoConfig, mesh: jax.sharding.Mesh | None) -> None:
+    """Refuses (``DeviceCountError``, naming the config field) a stage whose ``points_per_step``
+    does not divide among the devices of ``mesh``."""
+    for name, stage in (("pretrain", config.pretrain), ("main", config.main)):
+        if stage.points_per_step is not None:
+            training.check_divides(stage.points_per_step, mesh,
+                                   f"VIRDO's {name}.points_per_step {stage.points_per_step}")
+
+
+def pad_points(packed: PackedScenes, mesh: jax.sharding.Mesh | None, points_per_step: int | None) -> PackedScenes:
+    """``packed`` ready for a step on ``mesh``: where the step takes every row (``points_per_step``
+    None or at least the rows), its point rows padded with masked rows to a multiple of the devices
+    (``check_point_split`` makes a smaller ``points_per_step`` divide among them)."""
     rows = packed.points.shape[1]
     if points_per_step is not None and points_per_step < rows:
-        training.check_divides(points_per_step, mesh, f"VIRDO's {what} {points_per_step}")
         return packed
     padding = -rows % training.devices_of(mesh)
     if padding == 0:
@@ -216,7 +223,7 @@ def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run
               fresh: bool, progress: bool, mesh: jax.sharding.Mesh | None):
     """Stage 1; returns (trained {'object_codes', 'object_net'}, record, train seconds, epochs)."""
     stage = config.pretrain
-    packed = pad_points(pack(nominal_scenes), mesh, stage.points_per_step, "pretrain.points_per_step")
+    packed = pad_points(pack(nominal_scenes), mesh, stage.points_per_step)
     per_epoch = packed.num_scenes
     packed = training.put_replicated(packed, mesh)
     step_fn, optimizer = pretrain_step(config, mesh)
@@ -264,7 +271,7 @@ def _main_train(config: VirdoConfig, params, pretrain_identity: str, nominal_sce
     row_of_object = {s.object_id: i for i, s in enumerate(nominal_scenes)}
     nominal = training.put_replicated(pack(nominal_scenes), mesh)
     packed = pad_points(pack(deformed_scenes, [row_of_object[s.object_id] for s in deformed_scenes]), mesh,
-                        stage.points_per_step, "main.points_per_step")
+                        stage.points_per_step)
     per_epoch = packed.num_scenes
     packed = training.put_replicated(packed, mesh)
     frozen = training.put_replicated({k: params[k] for k in PRETRAIN_PARTS}, mesh)
@@ -295,6 +302,7 @@ def fit(train: Dataset, out_dir: str | Path, config: VirdoConfig, fresh: bool = 
     """
     check_training_set(train)
     mesh = training.data_parallel_mesh(devices)
+    check_point_split(config, mesh)
     out_dir = Path(out_dir)
     with training.run_dir_lock(out_dir):
         return _fit_locked(train, out_dir, config, fresh, progress, mesh)
