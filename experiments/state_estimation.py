@@ -17,8 +17,9 @@ Writes to ``DIR`` (default ``results/state_estimation/<split>``):
 metrics.json (the harness's schema: one entry per method, ``per_scene`` rows
 carrying their ``visibility``, a summary per level under ``visibility`` with
 the median and mean seconds per estimate), table.md and figures/ (observed
-points, estimate and ground truth of a few scenes per level; drawn with the
-methods of this invocation). The folder follows the harness's rules
+points, estimate and ground truth of a few scenes per level, every method of
+the document drawn: a method kept from an earlier invocation estimates the
+drawn scenes again from its run). The folder follows the harness's rules
 (``experiments.common``): locked while written, no file it did not write
 replaced, another run's results replaced only with ``--fresh``, and the
 entries of methods not rerun kept (``--method virdo`` after ``--method ssd``).
@@ -109,6 +110,14 @@ def run_method(name: str, split, levels: Sequence[str], observed: dict, settings
         "run_dir": str(run_dir.relative_to(out_dir)),
     }
     return entry, estimates
+
+
+def kept_estimates(name: str, run_dir: Path, scenes: Sequence[Scene], observed: dict) -> dict:
+    """{level: estimates of ``scenes``} of a method kept from an earlier invocation, from its run."""
+    module = methods.get(name)
+    model = module.load(run_dir)
+    return {level: [module.estimate(model, s.object_id, s.force, points) for s, points in zip(scenes, clouds)]
+            for level, clouds in observed.items()}
 
 
 def _cloud(result) -> np.ndarray | None:
@@ -217,9 +226,12 @@ def run_locked(split, levels: Sequence[str], noise: float, identity: dict, setti
     metrics, estimates = dict(kept), {}
     for name in settings.methods:
         metrics[name], estimates[name] = run_method(name, split, levels, observed, settings, out_dir)
+    drawn = min(settings.preset.figure_scenes, len(scenes))
+    for name in kept:  # the kept methods' estimates of the drawn scenes, so that every figure shows them all
+        estimates[name] = kept_estimates(name, out_dir / metrics[name]["run_dir"], scenes[:drawn], observed)
     figures = []
     for level in levels:
-        for index in range(min(settings.preset.figure_scenes, len(scenes))):
+        for index in range(drawn):
             path = out_dir / "figures" / f"{level}_{common.scene_name(*scenes[index].key)}.png"
             common.claim(out_dir, [path])
             write_figure(path, scenes[index], level, observed[level][index],

@@ -196,9 +196,12 @@ class OracleEstimator:
     def __init__(self, name: str):
         self.name = name
 
-    def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True):
+    def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True, **options):
+        return self.load(out_dir)
+
+    def load(self, run_dir):
         return TrainedModel(self.name, params={}, config=None, num_params=7, train_seconds=1.5, epochs=2,
-                            out_dir=str(out_dir))
+                            out_dir=str(run_dir))
 
     def estimate(self, model, object_id, force, observed):
         mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.4 + 0.1 * object_id + OFFSET)
@@ -228,6 +231,7 @@ def test_state_estimation_experiment_scores_every_level(tmp_path, monkeypatch):
             assert len(rows) == summary["num_scenes"] == document["num_test_scenes"] == 2
             assert OFFSET**2 * 1e3 <= summary["cd_mean"] < 1.3 * OFFSET**2 * 1e3
             assert summary["seconds_median"] > 0
+    assert len(document["figures"]) == 2 * len(partial.VISIBILITY_LEVELS)  # the smoke preset's 2 scenes
     assert all((out / figure).exists() for figure in document["figures"])
     table = (out / common.TABLE_FILE).read_text()
     assert "occluded visibility" in table and "Nearest scene" in table
@@ -241,7 +245,7 @@ class PlaneSSD:
     def __init__(self, ssd):
         self.ssd = ssd
 
-    def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True):
+    def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True, **options):
         assert {s.object_id for s in train} == {0}  # the base run never sees the target
         return plane_ssd(height_from="object code")
 
