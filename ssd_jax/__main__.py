@@ -262,6 +262,19 @@ def _naming_invalid_json(run_dir: Path, call):
                          f"JSON ({error})") from error
 
 
+def _check_record_before_training(out: Path, method: str, fresh: bool) -> None:
+    """Refuses to train into another method's run; with ``fresh``, retires the old record before the
+    old run is replaced, so that a killed retraining never sits beside a record of another split."""
+    path = out / CLI_FILE
+    if not path.exists():
+        return
+    recorded = read_json(path)
+    if isinstance(recorded, dict) and recorded.get("method") not in (None, method):
+        refuse(f"--out {out}: holds a {recorded['method']} run ({path}); choose another directory for {method}")
+    if fresh:
+        path.unlink()
+
+
 def command_train(args: argparse.Namespace) -> None:
     """``train``: fit the method on the split's training set, then record the run in cli.json (in a
     multi-process job, ``ssd_jax.distributed``, every process trains and the first records)."""
@@ -281,6 +294,7 @@ def command_train(args: argparse.Namespace) -> None:
                f"object(s) {', '.join(map(str, untrained))} have no scene of their object in the training "
                f"set of {data_path} (no nominal scene?); they would be answered by untrained codes")
     out = Path(args.out)
+    _check_record_before_training(out, args.method, args.fresh)
     model = _naming_invalid_json(out, lambda: method.fit(split.train, out, preset=args.preset, seed=args.seed,
                                                           fresh=args.fresh, devices=args.devices))
     if not training.is_primary_process():

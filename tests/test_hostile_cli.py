@@ -329,3 +329,12 @@ def test_estimate_warns_of_a_force_outside_the_training_range(trained, tmp_path,
     low, high = force_range(trained.dataset, 3)
     assert f"warning: |force| = 1e+06 is outside object 3's training range [{low:.4g}, {high:.4g}]" \
         in capsys.readouterr().err
+
+
+def test_train_refuses_a_folder_of_another_methods_run(trained, run_copy, capsys):
+    before = (run_copy / "cli.json").read_bytes()
+    code, _ = refusal(capsys, ["train", "--method", "nearest", "--data", str(trained.data), "--split", "known",
+                               "--out", str(run_copy), "--preset", "smoke"])
+    assert code == f"error: --out {run_copy}: holds a ssd run ({run_copy / 'cli.json'}); choose another directory " \
+                   "for nearest"
+    assert (run_copy / "cli.json").read_bytes() == before
