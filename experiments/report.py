@@ -7,9 +7,10 @@ its budget, failures and wall times, and the runs' figures. Where several
 runs fill the same cell (same experiment, split and options), the newest
 one (by its ``finished`` time) is shown and all are listed; ``--preset``
 fills the tables from the runs of one training budget only (every run is
-still listed).
+still listed); ``--data`` keeps only the runs of one dataset (a second
+simulator seed, say), in the tables and in the list.
 
-    python -m experiments.report [--results DIR] [--preset paper|cpu|smoke]
+    python -m experiments.report [--results DIR] [--preset paper|cpu|smoke] [--data FILE_NAME]
 """
 
 from __future__ import annotations
@@ -115,13 +116,20 @@ def probes_table(probes: list[tuple[Path, dict]]) -> str:
     return markdown_table(header, rows)
 
 
-def build_report(results_root: Path, preset: str | None = None) -> str:
+def same_data(recorded: str | None, data: str | None) -> bool:
+    """Whether a run's recorded ``data`` is ``data``: the same string or the same file name (None: any)."""
+    return data is None or (recorded is not None and (recorded == data or Path(recorded).name == Path(data).name))
+
+
+def build_report(results_root: Path, preset: str | None = None, data: str | None = None) -> str:
     """The markdown of REPORT.md for the runs under ``results_root``.
 
-    With ``preset`` the tables hold only runs of that preset; None = any.
+    With ``preset`` the tables and the run list hold only runs of that preset,
+    with ``data`` only runs of that dataset (its recorded name or file name);
+    None = any.
     """
     results_root = Path(results_root)
-    every_run = find_documents(results_root)
+    every_run = [(p, d) for p, d in find_documents(results_root) if same_data(d.get("data"), data)]
     found = [(p, d) for p, d in every_run if preset is None or d.get("preset") == preset]
     shown: list[tuple[Path, dict]] = []
     budget = "any preset" if preset is None else f"preset `{preset}` only"
@@ -239,11 +247,13 @@ def main(argv: list[str] | None = None) -> Path:
                         help="folder searched for metrics.json (default results/)")
     parser.add_argument("--preset", choices=tuple(EXPERIMENT_PRESETS), default=None,
                         help="fill the tables from runs of this preset only (default: any)")
+    parser.add_argument("--data", default=None,
+                        help="only runs of this dataset, by file name, e.g. sim_paper_seed1_v3.npz (default: any)")
     args = parser.parse_args(argv)
     if not Path(args.results).is_dir():
         raise SystemExit(f"{args.results} is not a folder; run an experiment first")
     path = Path(args.results) / REPORT_NAME
-    write_text(build_report(args.results, args.preset), path)
+    write_text(build_report(args.results, args.preset, args.data), path)
     print(f"wrote {path}")
     return path
 

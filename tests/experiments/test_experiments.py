@@ -309,6 +309,14 @@ def test_report_of_one_preset_leaves_other_presets_out_of_the_tables(oracle_resu
     assert f"{ours['cd_mean']:.4g} ± {ours['cd_std']:.4g}" in page.split("## Every run")[1]
 
 
+def test_report_of_one_dataset_leaves_other_datasets_out(oracle_results):
+    root, _, _ = oracle_results
+    assert table_row(report.build_report(root / "results", data="spheres.npz"), "| SSD | 0.872")[6] != "not run"
+    page = report.build_report(root / "results", data="another_seed.npz")  # no run of it
+    assert table_row(page, "| SSD | 0.872")[6] == "not run"
+    assert "spheres.npz" not in page
+
+
 def test_paper_numbers_match_the_paper_text():
     tex = Path(__file__).resolve().parents[3] / "shared" / "paper" / "shape-space-deformer.tex"
     if not tex.is_file():
