@@ -39,7 +39,7 @@ import hashlib
 import io
 import math
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -332,19 +332,9 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     counts = model.count_params(state.params)
     if progress and training.is_primary_process():
         print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
-    template = template_of(config)
-    template_vertices = jnp.asarray(template.vertices, jnp.float32)
     step_fn = train_step(config, num_steps, mesh)
-    if mesh is None:
-        data = scene_arrays(dataset, patches, config)
-
-        def batches(step: int) -> dict:
-            index = batch_indices(step, pool, config)
-            return {"scenes": data, "template": template_vertices, "index": index}
-    else:
-        state = training.put_replicated(state, mesh)
-        batches = _data_parallel_batches(dataset, patches, config, pool, template_vertices, mesh, progress)
-
+    state = training.put_replicated(state, mesh)
+    batches = step_batches(dataset, patches, config, pool, mesh, progress)
     if training.is_primary_process():
         save_trivial_contacts(patches, run_dir)
     result = training.run_training(
@@ -359,11 +349,21 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     )
 
 
-def _data_parallel_batches(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig,
-                           pool: np.ndarray, template_vertices: jax.Array, mesh: jax.sharding.Mesh,
-                           progress: bool):
-    """The step -> batch function of a mesh: this process's range of scenes on each of its
-    devices, the template replicated, and each step's indices split over the devices."""
+def step_batches(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig, pool: np.ndarray,
+                 mesh: jax.sharding.Mesh | None, progress: bool = False) -> Callable[[int], dict]:
+    """The step -> batch function training runs (``batch_loss``'s batch): one device holds every
+    scene and each step's indices; on a mesh, each device holds its process's range of scenes, the
+    template is replicated and each step's indices are split over the devices (``progress``: say
+    which range a process holds, where there are several)."""
+    template_vertices = jnp.asarray(template_of(config).vertices, jnp.float32)
+    if mesh is None:
+        data = scene_arrays(dataset, patches, config)
+
+        def batches(step: int) -> dict:
+            index = batch_indices(step, pool, config)
+            return {"scenes": data, "template": template_vertices, "index": index}
+
+        return batches
     processes, me = jax.process_count(), jax.process_index()
     ranges = process_scene_ranges(pool, len(dataset), processes)
     pools = [pool[(pool >= r.start) & (pool < r.stop)] for r in ranges]
