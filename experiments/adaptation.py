@@ -51,7 +51,7 @@ def render_table(document: dict) -> str:
     retrain, config = facts["retraining"], facts["adapt_config"]
     scored = lambda entry: (f"{entry['cd_mean']:.4f} ± {entry['cd_std']:.4f}"  # noqa: E731
                             if entry["cd_mean"] is not None else "all failed")
-    cells = [f"{document['options']['k']}", scored(adapted), f"{facts['adapt_seconds']:.1f} s"]
+    cells = [f"{document['options'].get('k', 0)}", scored(adapted), f"{facts['adapt_seconds']:.1f} s"]
     if retrain is None:
         cells += ["not run", "-", "-"]
     else:
@@ -61,7 +61,7 @@ def render_table(document: dict) -> str:
                   f"{ratio} in {100 * facts['adapt_seconds'] / retrain['train_seconds']:.1f} % of the time"]
     header = ["k", "adapted CD x 1e3", "adaptation", "retrained CD x 1e3", "retraining", "adapted / retrained"]
     return (f"# A new object without retraining: target {document['options']['target']}, k = "
-            f"{document['options']['k']}\n\nSSD trained once without the target (base run: "
+            f"{document['options'].get('k', 0)}\n\nSSD trained once without the target (base run: "
             f"{facts['base_train_seconds']:.0f} s), then only the target's code fitted to its k + 1 training scenes "
             f"({config['code_steps']} Adam steps at {config['code_lr']:g}"
             f"{', then ' + str(config['finetune_steps']) + ' on every parameter' if config['finetune_steps'] else ''}"
