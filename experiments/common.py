@@ -317,13 +317,18 @@ def check_output_folder(out_dir: Path, identity: dict, method_names: Sequence[st
               f"({'; '.join(differences)})", flush=True)
 
 
+def device_options(settings: Settings) -> dict:
+    """The keyword arguments of a method's ``fit`` that ``--devices`` asks for: ``{"devices": N}``,
+    or none without the option (the method's default: all local devices)."""
+    return {} if settings.devices is None else {"devices": settings.devices}
+
+
 def fit_method(module, split, settings: Settings, run_dir: Path) -> tuple[TrainedModel, float]:
     """(trained model, wall seconds): ``fit`` on the split's train scenes into ``run_dir`` (on
     ``settings.devices`` devices where given, else the method's default: all)."""
     started = time.perf_counter()
-    devices = {} if settings.devices is None else {"devices": settings.devices}
     model = module.fit(split.train, run_dir, preset=settings.preset.name, seed=settings.seed,
-                       fresh=settings.fresh, progress=settings.progress, **devices)
+                       fresh=settings.fresh, progress=settings.progress, **device_options(settings))
     return model, time.perf_counter() - started
 
 
