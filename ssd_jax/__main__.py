@@ -272,7 +272,7 @@ def _check_record_before_training(out: Path, method: str, fresh: bool) -> None:
     if isinstance(recorded, dict) and recorded.get("method") not in (None, method):
         refuse(f"--out {out}: holds a {recorded['method']} run ({path}); choose another directory for {method}")
     if fresh:
-        path.unlink()
+        path.unlink(missing_ok=True)  # every process of a multi-process job retires it; one of them first
 
 
 def command_train(args: argparse.Namespace) -> None:
