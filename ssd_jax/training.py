@@ -537,7 +537,7 @@ def _restore_newest_readable(run_dir: Path, state_template: TrainState) -> Resto
         for step in steps:
             try:
                 state, train_seconds = _restore_step(manager, step, run_dir, state_template)
-            except RunMismatchError:
+            except (RunMismatchError, MemoryError):  # a mismatch or a lack of memory is not a damaged file
                 raise
             except Exception as error:  # any failure to read makes this checkpoint unusable
                 reasons.append(f"step {step}: {type(error).__name__}: {_first_line(error)}")
@@ -618,15 +618,23 @@ def _save(manager: ocp.CheckpointManager, state: TrainState, train_seconds: floa
     manager.wait_until_finished()
 
 
+def _logged_step(line: str) -> int | None:
+    """The step of one log line, or None for a line that is not a whole record (a torn last append)."""
+    try:
+        record = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    step = record.get("step") if isinstance(record, dict) else None
+    return step if isinstance(step, int) else None
+
+
 def _trim_log(log_path: Path, last_step: int) -> None:
-    """Drops log lines past ``last_step`` (written by a session killed after its last checkpoint,
-    or before its first one)."""
+    """Drops log lines past ``last_step`` (written by a process killed after its last checkpoint,
+    or before its first one), and a torn line such a kill leaves."""
     if not log_path.exists():
         return
-    kept = [
-        line for line in log_path.read_text().splitlines()
-        if line.strip() and json.loads(line)["step"] <= last_step
-    ]
+    steps = [(line, _logged_step(line)) for line in log_path.read_text().splitlines()]
+    kept = [line for line, step in steps if step is not None and step <= last_step]
     log_path.write_text("".join(line + "\n" for line in kept))
 
 

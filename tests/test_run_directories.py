@@ -403,3 +403,16 @@ def test_case8_the_lookup_refuses_to_overwrite_another_methods_run(ssd_copy):
     with pytest.raises(training.RunMismatchError, match=rf"{ssd_copy} holds a trained run \(checkpoints\)"):
         nearest.fit(make_dataset(3, 2), ssd_copy, preset="smoke")
     assert tree_bytes(ssd_copy) == before
+
+
+def test_case8_a_torn_last_log_line_of_a_killed_run_is_dropped_on_resume(tmp_path):
+    step_fn = training.make_train_step(least_squares, OPTIMIZER)
+    run = tmp_path / "run"
+    training.run_training(fresh_state(), step_fn, batches, 6, run, CONFIG, checkpoint_every=3, log_every=1,
+                          progress=False)
+    log = run / training.LOG_FILE
+    log.write_text(log.read_text() + '{"step": 7, "loss": 0.1')  # the append a kill cut short
+    training.run_training(fresh_state(), step_fn, batches, 9, run, CONFIG, checkpoint_every=3, log_every=1,
+                          progress=False)
+    steps = [json.loads(line)["step"] for line in log.read_text().splitlines()]
+    assert steps == list(range(1, 10))
