@@ -5,8 +5,10 @@ A method is one package under ``ssd_jax/`` (``config``, ``model``, ``loss``,
 exports
 
     PRESETS: tuple[str, ...]                    training budgets it knows ("paper", "cpu", "smoke")
-    fit(train: Dataset, out_dir, preset="cpu", seed=0, fresh=False, progress=True)
-        -> TrainedModel                         trains, or resumes / reuses a run in out_dir
+    fit(train: Dataset, out_dir, preset="cpu", seed=0, fresh=False, progress=True, devices=None)
+        -> TrainedModel                         trains, or resumes / reuses a run in out_dir;
+                                                devices: data-parallel over that many local
+                                                devices (None: all; ssd_jax.training)
     load(run_dir) -> TrainedModel               a finished run, read back without its data
     reconstruct(model, scenes) -> list[mesh | ReconstructionFailure]
                                                 one result per scene, from the scene's object
