@@ -102,7 +102,8 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
         seed, run_dir, preset, source = run["seed"], Path(run["run_dir"]), run["preset"], run
     split = common.make_split(split_name, common.load_dataset(data_path), **options)
     model = module.fit(split.train, run_dir, preset=preset, seed=seed,
-                       fresh=settings.fresh and source is None, progress=settings.progress)
+                       fresh=settings.fresh and source is None, progress=settings.progress,
+                       **common.device_options(settings))
     if source is not None and model.epochs != source["epochs"]:
         raise SystemExit(f"{method}: the checkpoint in {run_dir} has {model.epochs} epochs but "
                          f"{source['metrics']} recorded {source['epochs']}; rerun that experiment")

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> dict:
     ssd = methods.get("ssd")
     started = time.perf_counter()
     model = ssd.fit(carved.train, out_dir / "runs" / name.replace("/", "_"), preset=config,
-                    fresh=settings.fresh, progress=settings.progress)
+                    fresh=settings.fresh, progress=settings.progress, **common.device_options(settings))
     wall = time.perf_counter() - started
     nominal = [s for s in carved.train if s.is_nominal]
     scenes = list(carved.test) + nominal
