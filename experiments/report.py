@@ -203,6 +203,8 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
                      + ", ".join(f"{m}: `{e['source_metrics'] or 'trained by efficiency'}`"
                                  for m, e in document["methods"].items()) + ".\n")
 
+    lines += beyond_the_paper(found)
+
     probes = select(found, "virdo_probe")
     if probes:
         lines += ["## VIRDO pretraining probes (`python -m experiments.virdo_probe`)\n",
@@ -220,6 +222,34 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
         lines.append(f"### {document['experiment']} / {path.parent}\n")
         lines.append(tables.figure_links(document, prefix=f"{path.parent.as_posix()}/"))
     return "\n".join(lines)
+
+
+def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
+    """Sections of the runs beyond the paper's tables: state estimation (each run's table) and new
+    objects without retraining (one row per adapted run: its CD and seconds beside retraining's)."""
+    from experiments import state_estimation
+
+    lines = []
+    for path, document in select(found, "state_estimation"):
+        table = state_estimation.render_table(document).split("\n", 1)[1]  # without its title
+        lines += [f"## State estimation, {document['split']} split (`{path.parent}`)\n", table]
+    adapted = sorted(select(found, "object_gen_adapt"), key=lambda item: (item[1]["options"]["target"],
+                                                                        object_gen_k(item[1])))
+    if adapted:
+        rows = []
+        for path, document in adapted:
+            entry, facts = document["methods"]["ssd"], document["adaptation"]
+            retrain = facts["retraining"] or {}
+            rows.append([str(document["options"]["target"]), str(object_gen_k(document)), tables.fmt_ours(entry),
+                         f"{facts['adapt_seconds']:.1f}",
+                         tables.fmt_ours(retrain) if retrain else "not run",
+                         f"{retrain['train_seconds']:.0f}" if retrain else "-", f"`{path.parent}`"])
+        lines += ["## A new object without retraining (`object_gen --adapt`)\n",
+                  "SSD trained once without the target, then only the target's code fitted to its k + 1 "
+                  "training scenes, beside retraining on the split (CD x 1e3).\n",
+                  markdown_table(["target", "k", "adapted", "adaptation s", "retrained", "retraining s", "run"],
+                                 rows)]
+    return lines
 
 
 def runs_table(found: list[tuple[Path, dict]]) -> str:

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from experiments import adaptation, common, object_gen, state_estimation
+from experiments import adaptation, common, object_gen, report, state_estimation
 from ssd_jax import methods
 from ssd_jax.data import DataError, Dataset, Scene, partial, save
 from ssd_jax.methods import TrainedModel
@@ -235,6 +235,10 @@ def test_state_estimation_experiment_scores_every_level(tmp_path, monkeypatch):
     assert all((out / figure).exists() for figure in document["figures"])
     table = (out / common.TABLE_FILE).read_text()
     assert "occluded visibility" in table and "Nearest scene" in table
+    page = report.build_report(tmp_path)
+    assert "## State estimation, random split (`out`)" in page
+    cd = document["methods"]["nearest"]["visibility"]["occluded"]["cd_mean"]
+    assert f"| Nearest scene | {cd:.4f}" in page.split("## State estimation")[1]
     with pytest.raises(common.OutputConflictError, match="--fresh"):
         state_estimation.main(argv + ["--method", "ssd", "--noise", "0.01"])
 
@@ -270,3 +274,5 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     assert entry["cd_mean"] < 0.05**2 * 1e3
     assert document["adaptation"]["retraining"] is None  # no retrained run of the split in --out
     assert "not run" in (tmp_path / "k2_adapt" / common.TABLE_FILE).read_text()
+    row = next(line for line in report.build_report(tmp_path).splitlines() if line.startswith("| 1 | 2 |"))
+    assert row.split("|")[3].strip().startswith(f"{entry['cd_mean']:.4g}") and "not run" in row
