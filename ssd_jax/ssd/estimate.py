@@ -91,6 +91,9 @@ def contact_codes(params: dict, patches: jax.Array) -> jax.Array:
     return layers.force_encoder(params["force"], patches, mask, jnp.zeros((patches.shape[0], 3)))[1]
 
 
+_jitted_contact_codes = jax.jit(contact_codes)  # compiled once per patch shape, not per estimate
+
+
 @jax.jit
 def candidate_losses(params: dict, object_id: jax.Array, force: jax.Array, observed: jax.Array,
                      patches: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -149,7 +152,7 @@ def estimate(model: TrainedModel, object_id: int, force, observed,
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
     nominal_patch = subsample_contact(nominal_contact(model.extras["trivial_contacts"], object_id),
                                       model.config.max_contact_points)
-    nominal_code = jax.jit(contact_codes)(params, jnp.asarray(nominal_patch[None]))[0]
+    nominal_code = _jitted_contact_codes(params, jnp.asarray(nominal_patch[None]))[0]
     nominal_surface = np.asarray(render_code(  # the nominal shape, as ``render`` draws it: zero force
         params, template_vertices, jnp.int32(object_id), jnp.zeros(3, jnp.float32), nominal_code))
     patches = candidate_patches(nominal_patch, nominal_surface, config.candidates, config.seed)

@@ -26,7 +26,7 @@ from ssd_jax import layers
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.data.partial import checked_observation
 from ssd_jax.virdo import model as networks
-from ssd_jax.virdo.reconstruct import mesh_sdf
+from ssd_jax.virdo.reconstruct import _deformed_sdf, _object_layers, mesh_sdf
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,11 +70,7 @@ def fit_contact_code(params: dict, object_id: jax.Array, force: jax.Array, obser
     return code, loss(code)
 
 
-@jax.jit
-def _deformed_sdf_of_code(params: dict, object_id: jax.Array, force: jax.Array, code: jax.Array,
-                          points: jax.Array) -> jax.Array:
-    object_layers = networks.object_weights(params, params["object_codes"][object_id])
-    return networks.deformed_sdf(object_layers, _deform_layers(params, object_id, code, force), points)[0]
+_code_deform_layers = jax.jit(_deform_layers)  # the deformation net's layers of the fitted code, once
 
 
 def estimate(model: TrainedModel, object_id: int, force, observed,
@@ -91,5 +87,7 @@ def estimate(model: TrainedModel, object_id: int, force, observed,
     params, object_j, force_j = model.params, jnp.int32(object_id), jnp.asarray(force)
     code, _ = fit_contact_code(params, object_j, force_j, jnp.asarray(observed[draw]), jnp.asarray(init),
                                config.iterations, config.learning_rate)
-    return mesh_sdf(lambda points: _deformed_sdf_of_code(params, object_j, force_j, code, points),
+    object_layers = _object_layers(params, object_j)  # generated once, not per chunk of the grid
+    deform_layers = _code_deform_layers(params, object_j, code, force_j)
+    return mesh_sdf(lambda points: _deformed_sdf(object_layers, deform_layers, points),
                     object_id, None, model.config.render)
