@@ -261,7 +261,8 @@ NEAR_RTOL = 2.0 ** (max(NUM_A, NUM_B - 1).bit_length() - 23)  # the documented b
 def test_near_chamfer_is_within_its_bound_of_the_reference(a, b):
     reference = brute_chamfer(a, b)
     value = float(near_chamfer(a, b))
-    assert reference - 1e-7 <= value <= reference * (1 + 2 * NEAR_RTOL) + 1e-7
+    float32 = 1e-6 * reference + 1e-7  # the value is summed in float32, the reference in float64
+    assert reference - float32 <= value <= reference * (1 + 2 * NEAR_RTOL) + float32
 
 
 def test_near_chamfer_gradient_is_the_nearest_neighbour_gradient():
