@@ -119,12 +119,14 @@ def virdo_step_ms(dataset: Dataset, preset: str, mesh, repeats: int) -> tuple[fl
     nominal = [s for s in dataset if s.is_nominal]
     deformed = [s for s in dataset if not s.is_nominal]
     row_of_object = {s.object_id: k for k, s in enumerate(nominal)}
-    packed = virdo_train.pad_points(virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed]),
-                                    mesh, config.main.points_per_step)
+    points_per_step = config.main.points_per_step
+    packed = virdo_train.step_rows(virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed]),
+                                   mesh, points_per_step)
     step_fn, optimizer = virdo_train.main_step(config, mesh)
     trainable = {part: params[part] for part in virdo_train.MAIN_PARTS}
     state = training.put_replicated(training.create_state(trainable, optimizer, config.seed + 1), mesh)
-    fixed = training.put_replicated({"data": packed, "nominal": virdo_data.pack(nominal),
+    fixed = training.put_replicated({"data": packed,
+                                     "nominal": virdo_train.step_rows(virdo_data.pack(nominal), None, points_per_step),
                                      "frozen": {part: params[part] for part in virdo_train.PRETRAIN_PARTS}}, mesh)
 
     def batch_of_step(step: int) -> dict:

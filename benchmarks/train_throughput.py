@@ -24,7 +24,11 @@ hyper-network) and stage 2 (force encoder and deformation hyper-network) at
 the default preset (2,048 query points per step) and at the ``paper`` preset
 (every query point of the scene), and the ``paper`` schedule's wall time
 (10,000 pretraining epochs over the nominal scenes + 4,000 main epochs over the
-deformed ones; an upper bound, since VIRDO's pretraining may stop early).
+deformed ones; an upper bound, since VIRDO's pretraining may stop early). At
+the paper preset also the steps on the scenes' rows as packed (``rows_as_packed``:
+the point gradients and neighbour search on every row, before the
+surface-first layout of ``ssd_jax.virdo.data``) and a breakdown of one scene's
+loss, gradient and correspondence Chamfer (``breakdown_ms``).
 """
 
 from __future__ import annotations
@@ -39,12 +43,14 @@ import numpy as np
 
 from benchmarks.common import machine_info, markdown_table, ssd_render_flops, time_call, write_json
 from ssd_jax import training
+from ssd_jax.chamfer import one_way
 from ssd_jax.data import Dataset, load
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd.reconstruct import template_of
 from ssd_jax.ssd import train as ssd_train
 from ssd_jax.virdo import config as virdo_config
 from ssd_jax.virdo import data as virdo_data
+from ssd_jax.virdo import loss as virdo_loss
 from ssd_jax.virdo import model as virdo_model
 from ssd_jax.virdo import train as virdo_train
 from ssd_jax.virdo.config import VirdoConfig
@@ -144,11 +150,20 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     }
 
 
-def _virdo_stage(config: VirdoConfig, params: dict, nominal, deformed, repeats: int) -> dict:
-    """Median step times (ms) of VIRDO's stage 1 and stage 2 for one config."""
-    packed_nominal = virdo_data.pack(nominal)
+def _virdo_stage(config: VirdoConfig, params: dict, nominal, deformed, repeats: int,
+                 surface_first: bool = True) -> dict:
+    """Median step times (ms) of VIRDO's stage 1 and stage 2 for one config, on the rows the
+    trainers lay out (``virdo_train.step_rows``), or, with ``surface_first=False``, on the scenes'
+    rows as packed (every row's point gradient and neighbour search: the step before the
+    surface-first layout)."""
+    def rows(packed, points_per_step):
+        return virdo_train.step_rows(packed, None, points_per_step) if surface_first else packed
+
+    packed_nominal = rows(virdo_data.pack(nominal), config.pretrain.points_per_step)
     row_of_object = {s.object_id: i for i, s in enumerate(nominal)}
-    packed_deformed = virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed])
+    packed_deformed = rows(virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed]),
+                           config.main.points_per_step)
+    main_nominal = rows(virdo_data.pack(nominal), config.main.points_per_step)
     pre_step, pre_optimizer = virdo_train.pretrain_step(config)
     pre_state = training.create_state(  # a copy: the step donates it, stage 2 needs the original
         jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in virdo_train.PRETRAIN_PARTS}),
@@ -162,15 +177,52 @@ def _virdo_stage(config: VirdoConfig, params: dict, nominal, deformed, repeats: 
     frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
     main_fn, main_optimizer = virdo_train.main_step(config)
     main_state = training.create_state(
-        {k: params[k] for k in virdo_train.MAIN_PARTS}, main_optimizer, 1
+        jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in virdo_train.MAIN_PARTS}), main_optimizer, 1
     )
     main = time_steps(
         main_fn, main_state,
-        lambda k: {"data": packed_deformed, "nominal": packed_nominal, "frozen": frozen,
+        lambda k: {"data": packed_deformed, "nominal": main_nominal, "frozen": frozen,
                    "index": jnp.int32(k % packed_deformed.num_scenes)},
         repeats,
     )
     return {"pretrain_step_ms": pretrain["median_ms"], "main_step_ms": main["median_ms"]}
+
+
+def _virdo_breakdown(config: VirdoConfig, params: dict, nominal, deformed, repeats: int) -> dict:
+    """Where VIRDO's stage-2 and stage-1 time goes (ms, one scene, the trainers' rows): the loss
+    alone, the loss and its gradient, the correspondence Chamfer's gradient alone (its neighbour
+    search is most of it), and stage 1's loss and gradient."""
+    key = jax.random.PRNGKey(0)
+    packed_nominal = virdo_train.step_rows(virdo_data.pack(nominal), None, config.pretrain.points_per_step)
+    row_of_object = {s.object_id: i for i, s in enumerate(nominal)}
+    packed = virdo_train.step_rows(virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed]),
+                                   None, config.main.points_per_step)
+    main_nominal = virdo_train.step_rows(virdo_data.pack(nominal), None, config.main.points_per_step)
+    scene = virdo_data.scene_batch(packed, main_nominal, jnp.int32(0), key, config.main.points_per_step)
+    shape = virdo_data.scene_batch(packed_nominal, None, jnp.int32(0), key, config.pretrain.points_per_step)
+    frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
+    trainable = {k: params[k] for k in virdo_train.MAIN_PARTS}
+    main_loss = jax.jit(lambda t, b: virdo_loss.main_loss(t, frozen, b, config)[0])
+    main_grad = jax.jit(jax.grad(lambda t, b: virdo_loss.main_loss(t, frozen, b, config)[0]))
+    surface = scene.rows_with_surface
+    on = (scene.mask & (scene.sdf == 0.0))[:surface]
+
+    def chamfer(points, batch):
+        return (one_way(points, batch.nominal_points, on, batch.nominal_mask)
+                + one_way(batch.nominal_points, points, batch.nominal_mask, on))
+
+    chamfer_grad = jax.jit(jax.grad(chamfer))
+    pre_loss = jax.jit(lambda t, b: virdo_loss.pretrain_loss(t, {}, b, config)[0])
+    pre_grad = jax.jit(jax.grad(lambda t, b: virdo_loss.pretrain_loss(t, {}, b, config)[0]))
+    return {
+        "main: loss": time_call(lambda: main_loss(trainable, scene), repeats)["median_ms"],
+        "main: loss + gradient": time_call(lambda: main_grad(trainable, scene), repeats)["median_ms"],
+        "main: correspondence Chamfer + gradient": time_call(
+            lambda: chamfer_grad(scene.points[:surface], scene), repeats)["median_ms"],
+        "pretrain: loss": time_call(lambda: pre_loss(frozen, shape), repeats)["median_ms"],
+        "pretrain: loss + gradient": time_call(lambda: pre_grad(frozen, shape), repeats)["median_ms"],
+        "surface rows of the timed scene": surface,
+    }
 
 
 def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
@@ -199,6 +251,12 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
             ) * 1e-3 / 60,
             "repeats": count,
         }
+    paper_config = virdo_config.preset(paper_preset)
+    paper_params = virdo_model.fresh_params(paper_config, dataset.num_objects)
+    rows[paper_preset]["rows_as_packed"] = _virdo_stage(  # before the surface-first layout
+        paper_config, paper_params, nominal, deformed, paper_repeats, surface_first=False)
+    rows[paper_preset]["breakdown_ms"] = _virdo_breakdown(
+        paper_config, paper_params, nominal, deformed, paper_repeats)
     default, paper = rows[preset], rows[paper_preset]
     return {
         "preset": preset,
@@ -259,9 +317,14 @@ def main(argv=None) -> dict:
         + [[f"VIRDO {stage} ({name}, {row['query_points_per_step']} points)", row[f"{stage}_step_ms"],
             1e3 / row[f"{stage}_step_ms"], row["query_points_per_step"] * 1e3 / row[f"{stage}_step_ms"],
             "", ""]
-           for name, row in virdo["presets"].items() for stage in ("pretrain", "main")],
+           for name, row in virdo["presets"].items() for stage in ("pretrain", "main")]
+        + [[f"VIRDO {stage} ({virdo_paper}, rows as packed: before)",
+            virdo["presets"][virdo_paper]["rows_as_packed"][f"{stage}_step_ms"], "", "", "", ""]
+           for stage in ("pretrain", "main")],
     ))
     print("SSD step breakdown (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in ssd["breakdown_ms"].items()))
+    print(f"VIRDO {virdo_paper} breakdown (ms): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in virdo["presets"][virdo_paper]["breakdown_ms"].items()))
     print(f"paper-preset training estimate: SSD {ssd['paper_preset_minutes']:.1f} min "
           f"({ssd['paper_preset_steps']} steps); VIRDO {virdo['paper_preset_minutes']:.0f} min "
           f"(no early stop)")

@@ -44,15 +44,15 @@ DEFAULT_CHUNK_SIZE = 1024
 
 
 def _pairwise_sq_dist(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Squared distances, (n, 3) x (m, 3) -> (n, m), via one full-float32 matmul.
+    """Squared distances, (n, 3) x (m, 3) -> (n, m), as sums of squared coordinate differences.
 
-    The matmul asks for HIGHEST precision: JAX's default lets GPUs use TF32
-    (10-bit mantissa), which would pick wrong nearest neighbours.
+    Not ``|a|^2 + |b|^2 - 2 a.b``: that form loses the small distances of near
+    neighbours to cancellation (an absolute error of ~1e-7 |a|^2, about 1e-3 of
+    a squared distance of 1e-4 in the unit box, enough to pick a farther
+    neighbour), and its matrix product is held in memory, where XLA fuses these
+    differences, the minimum and its index into one pass.
     """
-    a_sq = jnp.sum(a * a, axis=-1)[:, None]
-    b_sq = jnp.sum(b * b, axis=-1)[None, :]
-    cross = jnp.matmul(a, b.T, precision=jax.lax.Precision.HIGHEST)
-    return jnp.maximum(a_sq + b_sq - 2.0 * cross, 0.0)
+    return sum((a[:, None, k] - b[None, :, k]) ** 2 for k in range(a.shape[1]))
 
 
 def nearest_index(
@@ -153,8 +153,7 @@ def _near_index(a: jax.Array, b: jax.Array) -> jax.Array:
     a = jax.lax.stop_gradient(a)
     b = jax.lax.stop_gradient(b)
     bits = max(1, (b.shape[0] - 1).bit_length())
-    sq_dist = sum((a[:, None, k] - b[None, :, k]) ** 2 for k in range(a.shape[1]))  # (n, m)
-    key = jax.lax.bitcast_convert_type(sq_dist, jnp.int32)
+    key = jax.lax.bitcast_convert_type(_pairwise_sq_dist(a, b), jnp.int32)
     low = (1 << bits) - 1
     key = (key & ~low) | jnp.arange(b.shape[0], dtype=jnp.int32)[None, :]
     return jnp.min(key, axis=1) & low

@@ -221,14 +221,24 @@ def test_large_clouds_are_chunked_and_exact():
     np.testing.assert_allclose(float(compiled(a, a + shift)), float(shift @ shift), rtol=1e-4)
 
 
-def test_distance_matmul_asks_for_full_float32_precision():
-    """JAX's default precision lets GPUs use TF32, which picks wrong neighbours: the
-    nearest-neighbour search must request HIGHEST (CPU results cannot show this)."""
+def test_the_search_tells_apart_neighbours_a_cancelling_distance_confuses():
+    """Two candidates 0.01 from points near the unit box's corner, their squared distances 1e-4
+    and 1e-4 (1 + 4e-4) apart: within the ~1e-7 |a|^2 cancellation error of |a|^2 + |b|^2 - 2 a.b
+    (which, on a GPU, JAX's default TF32 matrix product makes far larger), and well outside the
+    error of the coordinate differences the search sums. It must pick the nearer every time."""
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0.85, 0.95, (256, 3)).astype(np.float32)
+    direction = rng.normal(size=(256, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    nearer = a + (0.01 * direction).astype(np.float32)
+    farther = a + (0.01 * (1 + 2e-4) * direction[:, [1, 2, 0]]).astype(np.float32)
+    true_sq = lambda b: np.sum((b.astype(np.float64) - a) ** 2, axis=1)  # noqa: E731
+    assert np.all(true_sq(farther) > true_sq(nearer) * (1 + 2e-4))
+    for k in range(len(a)):
+        index = chamfer.nearest_index(a[k:k + 1], np.stack([farther[k], nearer[k]]))
+        assert int(index[0]) == 1, k
     jaxpr = str(jax.make_jaxpr(chamfer.chamfer_distance)(grid_cloud()[:40], grid_cloud()[:30]))
-    assert jaxpr.count("dot_general") >= 2
-    assert jaxpr.count("dot_general") == jaxpr.count(
-        "precision=(Precision.HIGHEST, Precision.HIGHEST)"
-    )
+    assert "dot_general" not in jaxpr  # no matrix product whose precision a GPU could lower
 
 
 @SETTINGS

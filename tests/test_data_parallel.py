@@ -142,10 +142,16 @@ def test_counts_that_do_not_divide_among_the_devices_are_refused(report):
     assert refused["virdo_points"].startswith("VIRDO's main.points_per_step 250 does not divide among the 4")
 
 
-def test_virdo_splits_its_query_points_without_changing_the_run(report):
-    one, four = (np.array(report["virdo_losses"][n]) for n in ("1", "4"))
-    assert len(one) == 3 and np.all(np.isfinite(one))
-    np.testing.assert_allclose(four, one, rtol=LOSS_RTOL)
+@pytest.mark.parametrize("rows, steps", [("drawn", {"pretrain": 3}), ("whole", {"pretrain": 2, "main": 3})])
+def test_virdo_splits_its_query_points_without_changing_the_run(report, rows, steps):
+    """Drawn points, and every row of a scene laid out surface-first (whose surface and other rows
+    are each split among the devices): the same losses on 1 and 4 devices. A line per epoch, and
+    one at each checkpoint (the smoke main stage: steps 8, 10 and 16)."""
+    one, four = (report["virdo_losses"][f"{rows}{n}"] for n in ("1", "4"))
+    assert {stage: len(losses) for stage, losses in one.items()} == steps
+    for stage in steps:
+        assert np.all(np.isfinite(one[stage]))
+        np.testing.assert_allclose(four[stage], one[stage], rtol=LOSS_RTOL)
 
 
 def test_two_processes_each_pack_their_half_and_end_as_one_process(outputs):

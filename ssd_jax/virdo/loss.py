@@ -37,6 +37,12 @@ Correspondence (main stage):
     loss/disp   ||d||, the Frobenius norm of the displacements of all the
                 scene's query points (VIRDO: ``torch.norm``), unweighted.
 
+With a surface-first batch (``SceneBatch.surface_rows``, ``ssd_jax.virdo.data``)
+the point gradients and the Chamfer's warped points are computed on the rows
+that may be on the surface only; the other rows get the SDF (and the
+displacement) alone. Every term is the same, since each is zero off the
+surface rows.
+
 When a step uses a random subset of a scene's query points
 (``points_per_step``), every mean above is estimated without bias; ``loss/disp``
 is estimated as sqrt(M / m * sum_m ||d||^2) for m of the scene's M points, and
@@ -91,19 +97,37 @@ def _cosine(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
 def sdf_terms(
     pred_sdf: jax.Array, gradients: jax.Array, batch: SceneBatch, weights: PretrainConfig
 ) -> dict[str, jax.Array]:
-    """VIRDO's three SDF terms, weighted: pred_sdf (N,), its gradients (N, 3) w.r.t. the points."""
+    """VIRDO's three SDF terms, weighted: pred_sdf (N,), its gradients (S, 3) w.r.t. the first S =
+    ``batch.rows_with_surface`` points (the only rows where the normal term can be non-zero)."""
     real = batch.mask.astype(pred_sdf.dtype)
     on = real * (batch.sdf == 0.0)
     off = real - on
     count = jnp.maximum(jnp.sum(real), 1.0)
     clip = weights.sdf_clip
     inter = jnp.abs(jnp.clip(batch.sdf, -clip, clip) - jnp.clip(pred_sdf, -clip, clip))
-    normal = 1.0 - _cosine(gradients, batch.normals)
+    surface = gradients.shape[0]
+    normal = 1.0 - _cosine(gradients, batch.normals[:surface])
     return {
         "loss/sdf": weights.k_sdf * jnp.sum(on * jnp.abs(pred_sdf)) / count,
         "loss/inter": weights.k_inter * jnp.sum(off * inter) / count,
-        "loss/normal": weights.k_normal * jnp.sum(on * normal) / count,
+        "loss/normal": weights.k_normal * jnp.sum(on[:surface] * normal) / count,
     }
+
+
+def values_and_surface_gradients(function, points: jax.Array, surface_rows: int):
+    """A pointwise function's values at every point, and the vector-Jacobian product of its first
+    output with ones on the first ``surface_rows`` points only.
+
+    ``function`` maps (n, 3) points to a tuple of per-row outputs ((n,), ...), each row depending
+    on its own point only. Returns (outputs at all N points, each concatenated from the two parts;
+    gradients (surface_rows, 3) of the first output w.r.t. those points).
+    """
+    head, pullback = jax.vjp(function, points[:surface_rows])
+    (gradients,) = pullback((jnp.ones_like(head[0]),) + tuple(jnp.zeros_like(h) for h in head[1:]))
+    if surface_rows == points.shape[0]:
+        return head, gradients
+    tail = function(points[surface_rows:])
+    return tuple(jnp.concatenate([h, t]) for h, t in zip(head, tail)), gradients
 
 
 def _total(stats: dict[str, jax.Array]) -> tuple[jax.Array, dict[str, jax.Array]]:
@@ -119,7 +143,8 @@ def pretrain_loss(
     weights = config.pretrain
     object_code = trainable["object_codes"][batch.object_index]
     layers = model.object_weights(trainable, object_code)
-    pred_sdf, gradients = value_and_point_gradient(lambda x: model.sdf(layers, x), batch.points)
+    (pred_sdf,), gradients = values_and_surface_gradients(
+        lambda x: (model.sdf(layers, x),), batch.points, batch.rows_with_surface)
     stats = sdf_terms(pred_sdf, gradients, batch, weights)
     stats["loss/hypo"] = weights.k_hypo * mean_square(layers)
     stats["loss/emb"] = weights.k_emb * jnp.mean(object_code**2)
@@ -141,15 +166,14 @@ def main_loss(
     object_layers = model.object_weights(params, object_code)
     deform_layers = model.deform_weights(params, force_code, object_code)
 
-    (pred_sdf, displacement), pullback = jax.vjp(
-        lambda x: model.deformed_sdf(object_layers, deform_layers, x), batch.points
-    )
-    (gradients,) = pullback((jnp.ones_like(pred_sdf), jnp.zeros_like(displacement)))
+    surface = batch.rows_with_surface
+    (pred_sdf, displacement), gradients = values_and_surface_gradients(
+        lambda x: model.deformed_sdf(object_layers, deform_layers, x), batch.points, surface)
     stats = sdf_terms(pred_sdf, gradients, batch, weights)
 
     real = batch.mask
-    on = real & (batch.sdf == 0.0)
-    warped = batch.points + displacement
+    on = (real & (batch.sdf == 0.0))[:surface]
+    warped = (batch.points + displacement)[:surface]
     chamfer_sum = one_way(warped, batch.nominal_points, on, batch.nominal_mask) + one_way(
         batch.nominal_points, warped, batch.nominal_mask, on
     )

@@ -63,7 +63,7 @@ from ssd_jax.io import write_json
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.virdo import model
 from ssd_jax.virdo.config import RenderConfig, VirdoConfig, from_dict, to_dict
-from ssd_jax.virdo.data import PackedScenes, SceneBatch, pack, scene_batch
+from ssd_jax.virdo.data import PackedScenes, SceneBatch, pack, scene_batch, surface_first
 from ssd_jax.virdo.loss import main_loss, pretrain_loss
 from ssd_jax.virdo.reconstruct import render_nominal
 
@@ -167,19 +167,14 @@ def check_point_split(config: VirdoConfig, mesh: jax.sharding.Mesh | None) -> No
                                    f"VIRDO's {name}.points_per_step {stage.points_per_step}")
 
 
-def pad_points(packed: PackedScenes, mesh: jax.sharding.Mesh | None, points_per_step: int | None) -> PackedScenes:
+def step_rows(packed: PackedScenes, mesh: jax.sharding.Mesh | None, points_per_step: int | None) -> PackedScenes:
     """``packed`` ready for a step on ``mesh``: where the step takes every row (``points_per_step``
-    None or at least the rows), its point rows padded with masked rows to a multiple of the devices
+    None or at least the rows), its rows surface-first (``ssd_jax.virdo.data.surface_first``), the
+    surface rows and all rows padded with masked rows to a multiple of the devices
     (``check_point_split`` makes a smaller ``points_per_step`` divide among them)."""
-    rows = packed.points.shape[1]
-    if points_per_step is not None and points_per_step < rows:
+    if points_per_step is not None and points_per_step < packed.points.shape[1]:
         return packed
-    padding = -rows % training.devices_of(mesh)
-    if padding == 0:
-        return packed
-    pad = lambda array: jnp.pad(array, [(0, 0), (0, padding)] + [(0, 0)] * (array.ndim - 2))  # noqa: E731
-    return packed.replace(points=pad(packed.points), sdf=pad(packed.sdf), normals=pad(packed.normals),
-                          mask=pad(packed.mask))
+    return surface_first(packed, training.devices_of(mesh))
 
 
 def scene_index(step: int, per_epoch: int, mesh: jax.sharding.Mesh | None) -> jax.Array:
@@ -223,7 +218,7 @@ def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run
               fresh: bool, progress: bool, mesh: jax.sharding.Mesh | None):
     """Stage 1; returns (trained {'object_codes', 'object_net'}, record, train seconds, epochs)."""
     stage = config.pretrain
-    packed = pad_points(pack(nominal_scenes), mesh, stage.points_per_step)
+    packed = step_rows(pack(nominal_scenes), mesh, stage.points_per_step)
     per_epoch = packed.num_scenes
     packed = training.put_replicated(packed, mesh)
     step_fn, optimizer = pretrain_step(config, mesh)
@@ -269,9 +264,9 @@ def _main_train(config: VirdoConfig, params, pretrain_identity: str, nominal_sce
     """Stage 2; returns (trained {'force_net', 'deform_net'}, record, train seconds, epochs)."""
     stage = config.main
     row_of_object = {s.object_id: i for i, s in enumerate(nominal_scenes)}
-    nominal = training.put_replicated(pack(nominal_scenes), mesh)
-    packed = pad_points(pack(deformed_scenes, [row_of_object[s.object_id] for s in deformed_scenes]), mesh,
-                        stage.points_per_step)
+    nominal = training.put_replicated(step_rows(pack(nominal_scenes), None, stage.points_per_step), mesh)
+    packed = step_rows(pack(deformed_scenes, [row_of_object[s.object_id] for s in deformed_scenes]), mesh,
+                       stage.points_per_step)
     per_epoch = packed.num_scenes
     packed = training.put_replicated(packed, mesh)
     frozen = training.put_replicated({k: params[k] for k in PRETRAIN_PARTS}, mesh)

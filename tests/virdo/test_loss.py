@@ -11,7 +11,9 @@ the gradient with the GT normal on the surface, each a mean over all the
 step's real points; mean squares of the generated weights and of the codes;
 Chamfer (sum of both one-way means) of warped on-surface points to the
 nominal on-surface points; and ||d|| over the scene. Padded rows hold
-garbage that must not count.
+garbage that must not count. Each case also runs with a bound on the rows
+that hold the surface points (``SceneBatch.surface_rows``), which must give
+the same terms.
 """
 
 import dataclasses
@@ -51,8 +53,9 @@ def params():
                            affine_layers(MATRIX, SHIFT), CONTACT_CODE, FORCE_KERNEL, FORCE_BIAS)
 
 
-def scene_batch() -> tuple[SceneBatch, dict]:
-    """The batch (object 1) and its real arrays in float64."""
+def scene_batch(surface_rows: int | None = None) -> tuple[SceneBatch, dict]:
+    """The batch (object 1) and its real arrays in float64; ``surface_rows`` as in ``SceneBatch``
+    (the first ON rows are the on-surface ones, so any bound from ON on is true)."""
     rng = np.random.default_rng(0)
     points = rng.uniform(-0.9, 0.9, (REAL, 3))
     sdf = np.concatenate([np.zeros(ON), GT_OFF])
@@ -74,6 +77,7 @@ def scene_batch() -> tuple[SceneBatch, dict]:
         object_index=jnp.int32(1),
         nominal_points=jnp.asarray(nominal, jnp.float32),
         nominal_mask=jnp.asarray(nominal_mask),
+        surface_rows=surface_rows,
     )
     return batch, {"points": points, "sdf": sdf, "normals": normals,
                    "nominal": nominal[nominal_mask]}
@@ -105,8 +109,12 @@ def check(stats: dict, loss, expected: dict) -> None:
     assert float(stats["loss/total"]) == float(loss)
 
 
-def test_pretraining_terms_by_hand():
-    batch, real = scene_batch()
+SURFACE_ROWS = [None, ON, ON + 2]  # every row may be on the surface; exactly the ON rows; more
+
+
+@pytest.mark.parametrize("surface_rows", SURFACE_ROWS)
+def test_pretraining_terms_by_hand(surface_rows):
+    batch, real = scene_batch(surface_rows)
     pred = real["points"] @ NORMAL - OFFSET
     assert np.all(np.abs(pred[:ON]) > 1e-3)  # off the ReLU kink: the gradient is NORMAL there
     assert np.any(np.abs(pred[ON:]) > 0.3) and np.any(np.abs(pred[ON:]) < 0.3)  # both clip sides
@@ -119,8 +127,9 @@ def test_pretraining_terms_by_hand():
     check(stats, loss, expected)
 
 
-def test_main_stage_terms_by_hand():
-    batch, real = scene_batch()
+@pytest.mark.parametrize("surface_rows", SURFACE_ROWS)
+def test_main_stage_terms_by_hand(surface_rows):
+    batch, real = scene_batch(surface_rows)
     displacement = real["points"] @ MATRIX.T + SHIFT
     warped = real["points"] + displacement
     pred = warped @ NORMAL - OFFSET
