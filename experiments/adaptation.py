@@ -6,7 +6,15 @@ SSD is trained once on every scene of the *other* objects (the base run, in
 For split k (``object_gen``'s: the target's nominal shape plus k of its
 deformations in training), ``ssd_jax.ssd.adapt`` fits only the target's code
 to those k + 1 scenes, the networks frozen, and the adapted model
-reconstructs the split's test scenes. Retraining is the ordinary
+reconstructs the split's test scenes.
+
+The adaptation's settings are chosen on a validation scene carved out of the
+split's own training scenes, never on its test scenes: the last of the
+target's k deformed training scenes is held out, each of ``CANDIDATES`` (the
+code alone, then the code followed by fine-tuning every parameter for a few
+hundred steps at two rates) adapts to the other k scenes, and the one with
+the lowest Chamfer distance on the held-out scene adapts to all k + 1. With
+k = 0 there is nothing to hold out and the code alone is fitted. Retraining is the ordinary
 ``object_gen`` run of the same split (its metrics.json in
 ``results/object_gen/<stem>``, read when it is there and of the same run):
 its CD and training time stand beside the adaptation's CD and seconds.
@@ -28,6 +36,37 @@ from ssd_jax.data import Dataset
 from ssd_jax.data.splits import Split
 from ssd_jax.io import markdown_table, write_json, write_text
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
+
+
+CANDIDATES = (  # the adaptations the validation scene chooses among
+    AdaptConfig(),
+    AdaptConfig(finetune_steps=200, finetune_lr=1e-5),
+    AdaptConfig(finetune_steps=200, finetune_lr=1e-4),
+    AdaptConfig(finetune_steps=600, finetune_lr=1e-5),
+    AdaptConfig(finetune_steps=600, finetune_lr=1e-4),
+)
+
+
+def validation_cd(base, nominal, deformed, held_out, config: AdaptConfig, eval_points: int) -> float | None:
+    """CD x 1e3 on ``held_out`` of ``base`` adapted to ``nominal`` and ``deformed`` (None: it failed)."""
+    adapted = adapt(base, nominal, deformed, config)
+    outputs = list(methods.get("ssd").reconstruct(adapted, [held_out]))
+    per_scene, _ = scoring.score_all(outputs, [held_out], eval_points, scoring.EVAL_SEED)
+    return per_scene[0]["cd"] if per_scene else None
+
+
+def choose_adaptation(base, nominal, deformed, eval_points: int) -> tuple[AdaptConfig, list[dict]]:
+    """(the chosen AdaptConfig, one {config, validation_cd} per candidate): the last deformed training
+    scene held out, the others adapted to; with none, the code alone and no validation."""
+    if not deformed:
+        return AdaptConfig(), []
+    held_out, rest = deformed[-1], list(deformed[:-1])
+    tried = [{"config": dataclasses.asdict(candidate),
+              "validation_cd": validation_cd(base, nominal, rest, held_out, candidate, eval_points)}
+             for candidate in CANDIDATES]
+    scored = [(entry["validation_cd"], k) for k, entry in enumerate(tried) if entry["validation_cd"] is not None]
+    chosen = CANDIDATES[min(scored)[1]] if scored else AdaptConfig()
+    return chosen, tried
 
 
 def base_split(dataset: Dataset, target: int) -> Split:
@@ -64,9 +103,29 @@ def render_table(document: dict) -> str:
             f"{document['options'].get('k', 0)}\n\nSSD trained once without the target (base run: "
             f"{facts['base_train_seconds']:.0f} s), then only the target's code fitted to its k + 1 training scenes "
             f"({config['code_steps']} Adam steps at {config['code_lr']:g}"
-            f"{', then ' + str(config['finetune_steps']) + ' on every parameter' if config['finetune_steps'] else ''}"
-            "), against retraining on the split. Test scenes: "
+            f"{finetune_text(config)}"
+            "), against retraining on the split. " + validation_text(facts.get("validation")) + "Test scenes: "
             f"{document['num_test_scenes']}.\n\n" + markdown_table(header, [cells]) + "\n")
+
+
+def finetune_text(config: dict) -> str:
+    """', then N on every parameter at LR' for an adaptation that fine-tunes, else ''."""
+    if not config["finetune_steps"]:
+        return ""
+    return f", then {config['finetune_steps']} on every parameter at {config['finetune_lr']:g}"
+
+
+def validation_text(validation: dict | None) -> str:
+    """The table's sentence on how the adaptation was chosen."""
+    if not validation or not validation["candidates"]:
+        return "No deformed training scene to validate on: the code alone. "
+    tried = "; ".join(
+        f"{c['config']['finetune_steps']} fine-tuning steps"
+        f"{' at ' + format(c['config']['finetune_lr'], 'g') if c['config']['finetune_steps'] else ''}: "
+        + (f"{c['validation_cd']:.4f}" if c["validation_cd"] is not None else "failed")
+        for c in validation["candidates"])
+    return (f"Chosen on the held-out training scene {validation['held_out']} (CD x 1e3, adapted to the other "
+            f"training scenes; {validation['seconds']:.0f} s): {tried}. ")
 
 
 def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dataset,
@@ -82,8 +141,12 @@ def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dat
         base, _ = common.fit_method(ssd, base_split(dataset, target), settings, base_dir / "runs" / "ssd")
         target_scenes = [s for s in split.train if s.object_id == target]
         nominal = next(s for s in target_scenes if s.is_nominal)
+        deformed = [s for s in target_scenes if not s.is_nominal]
         started = time.perf_counter()
-        adapted = adapt(base, nominal, [s for s in target_scenes if not s.is_nominal])
+        chosen, tried = choose_adaptation(base, nominal, deformed, settings.preset.eval_points)
+        choose_seconds = time.perf_counter() - started
+        started = time.perf_counter()
+        adapted = adapt(base, nominal, deformed, chosen)
         adapt_seconds = time.perf_counter() - started
         scenes = list(split.test.scenes)
         outputs, _ = common.reconstruct_scenes(ssd, adapted, scenes, settings.progress)
@@ -95,7 +158,9 @@ def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dat
         document = {
             **adapt_identity, "units": scoring.UNITS, "methods": {"ssd": entry},
             "adaptation": {"adapt_seconds": adapt_seconds, "base_train_seconds": float(base.train_seconds),
-                           "adapt_config": dataclasses.asdict(AdaptConfig()),
+                           "adapt_config": dataclasses.asdict(chosen),
+                           "validation": {"held_out": deformed[-1].label if deformed else None,
+                                          "candidates": tried, "seconds": choose_seconds},
                            "retraining": retraining_entry(retrain_dir, identity)},
             "eval": {"num_points": settings.preset.eval_points, "seed": scoring.EVAL_SEED,
                      "fscore_taus": list(scoring.FSCORE_TAUS)},

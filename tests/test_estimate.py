@@ -272,6 +272,14 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     # the disc it renders on z = 0.25 against the square test surfaces; a plane 0.05 off would add 2.5 alone,
     # the base object's height (0.1) 22.5
     assert entry["cd_mean"] < 0.05**2 * 1e3
+    validation = document["adaptation"]["validation"]  # chosen on the last deformed training scene
+    tested = {s.label for s in scenes if (s.object_id, s.deform_id) in
+              {(e["object_id"], e["deform_id"]) for e in entry["per_scene"]}}
+    target_deformed = {s.label for s in scenes if s.object_id == 1 and not s.is_nominal}
+    assert validation["held_out"] in target_deformed - tested  # a training scene, never a test one
+    assert len(validation["candidates"]) == len(adaptation.CANDIDATES)
+    best = min(validation["candidates"], key=lambda c: c["validation_cd"])
+    assert document["adaptation"]["adapt_config"] == best["config"]
     assert document["adaptation"]["retraining"] is None  # no retrained run of the split in --out
     assert "not run" in (tmp_path / "k2_adapt" / common.TABLE_FILE).read_text()
     row = next(line for line in report.build_report(tmp_path).splitlines() if line.startswith("| 1 | 2 |"))
