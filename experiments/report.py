@@ -240,15 +240,21 @@ def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
         for path, document in adapted:
             entry, facts = document["methods"]["ssd"], document["adaptation"]
             retrain = facts["retraining"] or {}
-            rows.append([str(document["options"]["target"]), str(object_gen_k(document)), tables.fmt_ours(entry),
-                         f"{facts['adapt_seconds']:.1f}",
+            config = facts["adapt_config"]
+            fitted = (f"code, then {config['finetune_steps']} steps at {config['finetune_lr']:g}"
+                      if config["finetune_steps"] else "code only")
+            validation = facts.get("validation")
+            chosen_by = f"{validation['seconds']:.0f}" if validation and validation["candidates"] else "-"
+            rows.append([str(document["options"]["target"]), str(object_gen_k(document)), fitted,
+                         tables.fmt_ours(entry), f"{facts['adapt_seconds']:.1f}", chosen_by,
                          tables.fmt_ours(retrain) if retrain else "not run",
                          f"{retrain['train_seconds']:.0f}" if retrain else "-", f"`{path.parent}`"])
         lines += ["## A new object without retraining (`object_gen --adapt`)\n",
-                  "SSD trained once without the target, then only the target's code fitted to its k + 1 "
-                  "training scenes, beside retraining on the split (CD x 1e3).\n",
-                  markdown_table(["target", "k", "adapted", "adaptation s", "retrained", "retraining s", "run"],
-                                 rows)]
+                  "SSD trained once without the target, then the target's code fitted to its k + 1 "
+                  "training scenes and, where a held-out training scene chose it, every parameter fine-tuned "
+                  "on them (the choice's seconds apart), beside retraining on the split (CD x 1e3).\n",
+                  markdown_table(["target", "k", "fitted", "adapted", "adaptation s", "choosing s", "retrained",
+                                  "retraining s", "run"], rows)]
     return lines
 
 

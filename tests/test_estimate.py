@@ -283,4 +283,8 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     assert document["adaptation"]["retraining"] is None  # no retrained run of the split in --out
     assert "not run" in (tmp_path / "k2_adapt" / common.TABLE_FILE).read_text()
     row = next(line for line in report.build_report(tmp_path).splitlines() if line.startswith("| 1 | 2 |"))
-    assert row.split("|")[3].strip().startswith(f"{entry['cd_mean']:.4g}") and "not run" in row
+    cells = [cell.strip() for cell in row.split("|")]
+    chosen = document["adaptation"]["adapt_config"]
+    fitted = (f"code, then {chosen['finetune_steps']} steps at {chosen['finetune_lr']:g}"
+              if chosen["finetune_steps"] else "code only")
+    assert cells[3] == fitted and cells[4].startswith(f"{entry['cd_mean']:.4g}") and "not run" in row
