@@ -4,9 +4,10 @@ SSD is trained once on every scene of the *other* objects (the base run, in
 ``adapt_base[_target<T>]/runs/ssd`` beside the retrained run's folder:
 ``results/object_gen/adapt_base/`` for the paper's target, reused by every k).
 For split k (``object_gen``'s: the target's nominal shape plus k of its
-deformations in training), ``ssd_jax.ssd.adapt`` fits only the target's code
-to those k + 1 scenes, the networks frozen, and the adapted model
-reconstructs the split's test scenes.
+deformations in training), ``ssd_jax.ssd.adapt`` fits the target's code to
+those k + 1 scenes, the networks frozen, then fine-tunes every parameter on
+them where the validation below chose it, and the adapted model reconstructs
+the split's test scenes.
 
 The adaptation's settings are chosen on a validation scene carved out of the
 split's own training scenes, never on its test scenes: the last of the
@@ -101,7 +102,7 @@ def render_table(document: dict) -> str:
     header = ["k", "adapted CD x 1e3", "adaptation", "retrained CD x 1e3", "retraining", "adapted / retrained"]
     return (f"# A new object without retraining: target {document['options']['target']}, k = "
             f"{document['options'].get('k', 0)}\n\nSSD trained once without the target (base run: "
-            f"{facts['base_train_seconds']:.0f} s), then only the target's code fitted to its k + 1 training scenes "
+            f"{facts['base_train_seconds']:.0f} s), then the target's code fitted to its k + 1 training scenes "
             f"({config['code_steps']} Adam steps at {config['code_lr']:g}"
             f"{finetune_text(config)}"
             "), against retraining on the split. " + validation_text(facts.get("validation")) + "Test scenes: "
