@@ -150,20 +150,26 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     }
 
 
+def _virdo_packs(config: VirdoConfig, nominal, deformed, surface_first: bool = True):
+    """(stage 1's nominal scenes, stage 2's deformed scenes, stage 2's nominal targets), packed and laid
+    out as the trainers do (``virdo_train.step_rows``), or as packed with ``surface_first=False``."""
+    def rows(packed, points_per_step):
+        return virdo_train.step_rows(packed, None, points_per_step) if surface_first else packed
+
+    row_of_object = {s.object_id: i for i, s in enumerate(nominal)}
+    return (rows(virdo_data.pack(nominal), config.pretrain.points_per_step),
+            rows(virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed]),
+                 config.main.points_per_step),
+            rows(virdo_data.pack(nominal), config.main.points_per_step))
+
+
 def _virdo_stage(config: VirdoConfig, params: dict, nominal, deformed, repeats: int,
                  surface_first: bool = True) -> dict:
     """Median step times (ms) of VIRDO's stage 1 and stage 2 for one config, on the rows the
     trainers lay out (``virdo_train.step_rows``), or, with ``surface_first=False``, on the scenes'
     rows as packed (every row's point gradient and neighbour search: the step before the
     surface-first layout)."""
-    def rows(packed, points_per_step):
-        return virdo_train.step_rows(packed, None, points_per_step) if surface_first else packed
-
-    packed_nominal = rows(virdo_data.pack(nominal), config.pretrain.points_per_step)
-    row_of_object = {s.object_id: i for i, s in enumerate(nominal)}
-    packed_deformed = rows(virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed]),
-                           config.main.points_per_step)
-    main_nominal = rows(virdo_data.pack(nominal), config.main.points_per_step)
+    packed_nominal, packed_deformed, main_nominal = _virdo_packs(config, nominal, deformed, surface_first)
     pre_step, pre_optimizer = virdo_train.pretrain_step(config)
     pre_state = training.create_state(  # a copy: the step donates it, stage 2 needs the original
         jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in virdo_train.PRETRAIN_PARTS}),
@@ -193,11 +199,7 @@ def _virdo_breakdown(config: VirdoConfig, params: dict, nominal, deformed, repea
     alone, the loss and its gradient, the correspondence Chamfer's gradient alone (its neighbour
     search is most of it), and stage 1's loss and gradient."""
     key = jax.random.PRNGKey(0)
-    packed_nominal = virdo_train.step_rows(virdo_data.pack(nominal), None, config.pretrain.points_per_step)
-    row_of_object = {s.object_id: i for i, s in enumerate(nominal)}
-    packed = virdo_train.step_rows(virdo_data.pack(deformed, [row_of_object[s.object_id] for s in deformed]),
-                                   None, config.main.points_per_step)
-    main_nominal = virdo_train.step_rows(virdo_data.pack(nominal), None, config.main.points_per_step)
+    packed_nominal, packed, main_nominal = _virdo_packs(config, nominal, deformed)
     scene = virdo_data.scene_batch(packed, main_nominal, jnp.int32(0), key, config.main.points_per_step)
     shape = virdo_data.scene_batch(packed_nominal, None, jnp.int32(0), key, config.pretrain.points_per_step)
     frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
@@ -233,7 +235,7 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
     rows = {}
     for name, count in ((preset, repeats), (paper_preset, paper_repeats)):
         config = virdo_config.preset(name)
-        params = virdo_model.fresh_params(config, dataset.num_objects)
+        params = virdo_model.fresh_params(config, dataset.num_objects)  # the loop's last: the paper's
         times = _virdo_stage(config, params, nominal, deformed, count)
         points = config.main.points_per_step or int(
             np.median([len(s.points) for s in dataset.scenes])
@@ -251,12 +253,9 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
             ) * 1e-3 / 60,
             "repeats": count,
         }
-    paper_config = virdo_config.preset(paper_preset)
-    paper_params = virdo_model.fresh_params(paper_config, dataset.num_objects)
     rows[paper_preset]["rows_as_packed"] = _virdo_stage(  # before the surface-first layout
-        paper_config, paper_params, nominal, deformed, paper_repeats, surface_first=False)
-    rows[paper_preset]["breakdown_ms"] = _virdo_breakdown(
-        paper_config, paper_params, nominal, deformed, paper_repeats)
+        config, params, nominal, deformed, paper_repeats, surface_first=False)
+    rows[paper_preset]["breakdown_ms"] = _virdo_breakdown(config, params, nominal, deformed, paper_repeats)
     default, paper = rows[preset], rows[paper_preset]
     return {
         "preset": preset,

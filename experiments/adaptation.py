@@ -56,18 +56,19 @@ def validation_cd(base, nominal, deformed, held_out, config: AdaptConfig, eval_p
     return per_scene[0]["cd"] if per_scene else None
 
 
-def choose_adaptation(base, nominal, deformed, eval_points: int) -> tuple[AdaptConfig, list[dict]]:
-    """(the chosen AdaptConfig, one {config, validation_cd} per candidate): the last deformed training
-    scene held out, the others adapted to; with none, the code alone and no validation."""
+def choose_adaptation(base, nominal, deformed, eval_points: int) -> tuple[AdaptConfig, dict]:
+    """(the chosen AdaptConfig, {"held_out": its label, "candidates": one {config, validation_cd} per
+    candidate}): the last deformed training scene held out, the others adapted to; with none, the code
+    alone and no candidates."""
     if not deformed:
-        return AdaptConfig(), []
+        return AdaptConfig(), {"held_out": None, "candidates": []}
     held_out, rest = deformed[-1], list(deformed[:-1])
     tried = [{"config": dataclasses.asdict(candidate),
               "validation_cd": validation_cd(base, nominal, rest, held_out, candidate, eval_points)}
              for candidate in CANDIDATES]
     scored = [(entry["validation_cd"], k) for k, entry in enumerate(tried) if entry["validation_cd"] is not None]
     chosen = CANDIDATES[min(scored)[1]] if scored else AdaptConfig()
-    return chosen, tried
+    return chosen, {"held_out": held_out.label, "candidates": tried}
 
 
 def base_split(dataset: Dataset, target: int) -> Split:
@@ -109,6 +110,13 @@ def render_table(document: dict) -> str:
             f"{document['num_test_scenes']}.\n\n" + markdown_table(header, [cells]) + "\n")
 
 
+def fitted_text(config: dict) -> str:
+    """What an adaptation fitted, for the report: 'code only' or 'code, then N steps at LR'."""
+    if not config["finetune_steps"]:
+        return "code only"
+    return f"code, then {config['finetune_steps']} steps at {config['finetune_lr']:g}"
+
+
 def finetune_text(config: dict) -> str:
     """', then N on every parameter at LR' for an adaptation that fine-tunes, else ''."""
     if not config["finetune_steps"]:
@@ -144,7 +152,7 @@ def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dat
         nominal = next(s for s in target_scenes if s.is_nominal)
         deformed = [s for s in target_scenes if not s.is_nominal]
         started = time.perf_counter()
-        chosen, tried = choose_adaptation(base, nominal, deformed, settings.preset.eval_points)
+        chosen, validation = choose_adaptation(base, nominal, deformed, settings.preset.eval_points)
         choose_seconds = time.perf_counter() - started
         started = time.perf_counter()
         adapted = adapt(base, nominal, deformed, chosen)
@@ -160,8 +168,7 @@ def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dat
             **adapt_identity, "units": scoring.UNITS, "methods": {"ssd": entry},
             "adaptation": {"adapt_seconds": adapt_seconds, "base_train_seconds": float(base.train_seconds),
                            "adapt_config": dataclasses.asdict(chosen),
-                           "validation": {"held_out": deformed[-1].label if deformed else None,
-                                          "candidates": tried, "seconds": choose_seconds},
+                           "validation": {**validation, "seconds": choose_seconds},
                            "retraining": retraining_entry(retrain_dir, identity)},
             "eval": {"num_points": settings.preset.eval_points, "seed": scoring.EVAL_SEED,
                      "fscore_taus": list(scoring.FSCORE_TAUS)},

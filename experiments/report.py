@@ -227,7 +227,7 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
 def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
     """Sections of the runs beyond the paper's tables: state estimation (each run's table) and new
     objects without retraining (one row per adapted run: its CD and seconds beside retraining's)."""
-    from experiments import state_estimation
+    from experiments import adaptation, state_estimation
 
     lines = []
     for path, document in select(found, "state_estimation"):
@@ -240,9 +240,7 @@ def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
         for path, document in adapted:
             entry, facts = document["methods"]["ssd"], document["adaptation"]
             retrain = facts["retraining"] or {}
-            config = facts["adapt_config"]
-            fitted = (f"code, then {config['finetune_steps']} steps at {config['finetune_lr']:g}"
-                      if config["finetune_steps"] else "code only")
+            fitted = adaptation.fitted_text(facts["adapt_config"])
             validation = facts.get("validation")
             chosen_by = f"{validation['seconds']:.0f}" if validation and validation["candidates"] else "-"
             rows.append([str(document["options"]["target"]), str(object_gen_k(document)), fitted,

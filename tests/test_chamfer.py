@@ -234,9 +234,9 @@ def test_the_search_tells_apart_neighbours_a_cancelling_distance_confuses():
     farther = a + (0.01 * (1 + 2e-4) * direction[:, [1, 2, 0]]).astype(np.float32)
     true_sq = lambda b: np.sum((b.astype(np.float64) - a) ** 2, axis=1)  # noqa: E731
     assert np.all(true_sq(farther) > true_sq(nearer) * (1 + 2e-4))
-    for k in range(len(a)):
-        index = chamfer.nearest_index(a[k:k + 1], np.stack([farther[k], nearer[k]]))
-        assert int(index[0]) == 1, k
+    candidates = np.stack([farther, nearer], axis=1)  # (256, 2, 3): each point's own two
+    index = jax.vmap(chamfer.nearest_index)(a[:, None, :], candidates)[:, 0]
+    np.testing.assert_array_equal(index, np.ones(len(a)))
     jaxpr = str(jax.make_jaxpr(chamfer.chamfer_distance)(grid_cloud()[:40], grid_cloud()[:30]))
     assert "dot_general" not in jaxpr  # no matrix product whose precision a GPU could lower
 
