@@ -23,8 +23,8 @@ neighbour found by one float-ordered integer minimum (the neighbour's index
 packed into the distances' lowest mantissa bits, since XLA:CPU runs ``argmin``
 about ten times slower than ``min``), and the squared distance to that
 neighbour recomputed exactly. The neighbour it picks may be any point within
-a relative 2^(bits - 23) of the nearest distance (bits = the index's width,
-9 for 512 points: 6e-5), so its value is at most that much above the exact
+a relative 2^(bits - 23) of the nearest distance (bits = the width of the
+largest index, b padded to whole slices of ``_near_index``; 9 for 512 points: 6e-5), so its value is at most that much above the exact
 one, and its gradient is the nearest-neighbour gradient of the point it picked.
 
 ``chamfer_distance_kdtree(a, b)`` is the same distance for evaluation, on the
@@ -143,20 +143,38 @@ def chamfer_distance(
     return 0.5 * (forward + backward)
 
 
+NEAR_SLICES = 64  # column slices ``_near_index`` unrolls at most
+
+
 def _near_index(a: jax.Array, b: jax.Array) -> jax.Array:
     """(n,) int32 index into ``b`` of a point within 2^(bits - 23) (relative) of each point of ``a``'s nearest.
 
     Squared distances are non-negative floats, so their bit patterns order like
     the floats; the index replaces the lowest ``bits`` mantissa bits and one
     integer minimum gives a near-nearest point and its index together.
+
+    ``b``'s columns are taken in at most ``NEAR_SLICES`` slices of at least 8
+    points, folded by elementwise minima into one (n, width) array and reduced
+    at the end: XLA:CPU fuses that chain into one pass that never holds the
+    (n, m) grid, where a single minimum over the grid writes it to memory
+    first (0.9 ms against 8 ms for SSD's batch of 16 x 512 x 512, both ways).
+    ``b`` is padded to whole slices with copies of its first point, whose
+    larger indices lose every tie to it.
     """
     a = jax.lax.stop_gradient(a)
     b = jax.lax.stop_gradient(b)
-    bits = max(1, (b.shape[0] - 1).bit_length())
-    key = jax.lax.bitcast_convert_type(_pairwise_sq_dist(a, b), jnp.int32)
+    m = b.shape[0]
+    width = max(8, -(-m // NEAR_SLICES))
+    padded = jnp.concatenate([b, jnp.broadcast_to(b[:1], (-m % width, b.shape[1]))])
+    bits = max(1, (padded.shape[0] - 1).bit_length())
     low = (1 << bits) - 1
-    key = (key & ~low) | jnp.arange(b.shape[0], dtype=jnp.int32)[None, :]
-    return jnp.min(key, axis=1) & low
+    best = None
+    for start in range(0, padded.shape[0], width):
+        dist = _pairwise_sq_dist(a, padded[start : start + width])
+        key = jax.lax.bitcast_convert_type(dist, jnp.int32) & ~low
+        key = key | jnp.arange(start, start + width, dtype=jnp.int32)[None, :]
+        best = key if best is None else jnp.minimum(best, key)
+    return jnp.min(best, axis=1) & low
 
 
 def near_chamfer_distance(a: jax.Array, b: jax.Array) -> jax.Array:

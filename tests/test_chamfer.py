@@ -305,3 +305,17 @@ def test_near_chamfer_handles_repeated_points_and_batches():
 def test_near_chamfer_refuses_clouds_too_large_for_the_packed_index():
     with pytest.raises(ValueError, match="under 65536"):
         chamfer.near_chamfer_distance(np.zeros((1 << 16, 3), np.float32), np.zeros((4, 3), np.float32))
+
+
+@pytest.mark.parametrize("count", [1, 5, 8, 13, 100, 513, 1000])
+def test_near_index_picks_a_real_point_within_its_bound_at_any_cloud_size(count):
+    rng = np.random.default_rng(count)
+    a = rng.uniform(-1, 1, (200, 3)).astype(np.float32)
+    b = rng.uniform(-1, 1, (count, 3)).astype(np.float32)
+    index = np.asarray(jax.jit(chamfer._near_index)(a, b))
+    sq_dist = ((a[:, None].astype(np.float64) - b[None]) ** 2).sum(-1)
+    width = max(8, -(-count // chamfer.NEAR_SLICES))
+    bits = max(1, (-(-count // width) * width - 1).bit_length())  # the padded index's width
+    assert ((index >= 0) & (index < count)).all()  # never a padding copy
+    picked, best = sq_dist[np.arange(len(a)), index], sq_dist.min(1)
+    assert (picked <= best * (1 + 2.0 ** (bits - 23)) + 1e-7 * best + 1e-12).all()
