@@ -29,12 +29,23 @@ the paper preset also the steps on the scenes' rows as packed (``rows_as_packed`
 the point gradients and neighbour search on every row, before the
 surface-first layout of ``ssd_jax.virdo.data``) and a breakdown of one scene's
 loss, gradient and correspondence Chamfer (``breakdown_ms``).
+
+Host memory: the package sets glibc's malloc to keep freed buffers
+(``ssd_jax.host_memory``); the benchmark then runs itself again in a child
+process with ``SSD_JAX_HOST_ALLOCATOR=system`` (glibc's defaults, the step
+before that setting) and puts the child's step times under
+``system_allocator`` (``--no-baseline`` skips it; ``--quick`` never runs it).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import jax
@@ -42,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import machine_info, markdown_table, ssd_render_flops, time_call, write_json
-from ssd_jax import training
+from ssd_jax import host_memory, training
 from ssd_jax.chamfer import one_way
 from ssd_jax.data import Dataset, load
 from ssd_jax.ssd import config as ssd_config
@@ -283,6 +294,25 @@ def _dataset(path: str | None, quick: bool) -> tuple[Dataset, str]:
     return load(default), sim.portable_data_path(default)
 
 
+def system_allocator_baseline(argv: list[str]) -> dict:
+    """The same benchmark in a child process with glibc's malloc defaults: its matmul reference,
+    SSD's step and breakdown, and VIRDO's step times per preset."""
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "baseline.json")
+        env = {**os.environ, host_memory.ENV_ALLOCATOR: "system"}
+        subprocess.run([sys.executable, "-m", "benchmarks.train_throughput", *argv, "--no-baseline",
+                        "--json", path], env=env, check=True, stdout=subprocess.DEVNULL)
+        with open(path) as handle:
+            child = json.load(handle)
+    return {
+        "host_allocator": child["machine"]["host_allocator"],
+        "matmul_gflops": child["machine"]["matmul_gflops"],
+        "ssd": {key: child["ssd"][key] for key in ("step_ms", "fraction_of_matmul", "breakdown_ms")},
+        "virdo": {name: {key: row[key] for key in ("pretrain_step_ms", "main_step_ms")}
+                  for name, row in child["virdo"]["presets"].items()},
+    }
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write the results as JSON here")
@@ -294,6 +324,8 @@ def main(argv=None) -> dict:
                         help="timed VIRDO steps per stage at the paper preset (every query point)")
     parser.add_argument("--quick", action="store_true",
                         help="tiny data and networks (a check that the benchmark runs, not a measurement)")
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="skip the child run with glibc's malloc defaults (system_allocator)")
     args = parser.parse_args(argv)
     dataset, data_name = _dataset(args.data, args.quick)
     if args.quick:
@@ -302,11 +334,15 @@ def main(argv=None) -> dict:
     else:
         ssd_preset, virdo_preset, virdo_paper = "cpu", "cpu", "paper"
         repeats, virdo_repeats, paper_repeats = args.repeats, args.virdo_repeats, args.virdo_paper_repeats
-    machine = machine_info(256 if args.quick else 1024)
+    machine = {**machine_info(256 if args.quick else 1024), "host_allocator": host_memory.state()}
     paper_epochs = ssd_config.preset("paper").epochs
     ssd = bench_ssd(dataset, ssd_preset, repeats, machine["matmul_gflops"], paper_epochs)
     virdo = bench_virdo(dataset, virdo_preset, virdo_paper, virdo_repeats, paper_repeats)
     result = {"machine": machine, "ssd": ssd, "virdo": virdo, "data": data_name, "quick": args.quick}
+    if not (args.quick or args.no_baseline):
+        passed = [f"--{name.replace('_', '-')}={value}" for name, value in vars(args).items()
+                  if name in ("data", "repeats", "virdo_repeats", "virdo_paper_repeats") and value is not None]
+        result["system_allocator"] = system_allocator_baseline(passed)
     print(f"data: {data_name} ({len(dataset)} scenes)")
     print(f"matmul reference: {machine['matmul_gflops']:.1f} GFLOP/s ({machine['cpu_count']} CPUs)")
     print(markdown_table(
@@ -327,6 +363,12 @@ def main(argv=None) -> dict:
     print(f"paper-preset training estimate: SSD {ssd['paper_preset_minutes']:.1f} min "
           f"({ssd['paper_preset_steps']} steps); VIRDO {virdo['paper_preset_minutes']:.0f} min "
           f"(no early stop)")
+    if "system_allocator" in result:
+        base = result["system_allocator"]
+        print(f"with glibc's malloc defaults (SSD_JAX_HOST_ALLOCATOR=system): SSD step "
+              f"{base['ssd']['step_ms']:.1f} ms ({base['ssd']['fraction_of_matmul']:.0%} of matmul); "
+              + "; ".join(f"VIRDO {name} pretrain {row['pretrain_step_ms']:.1f} ms, main {row['main_step_ms']:.1f} ms"
+                          for name, row in base["virdo"].items()))
     write_json(result, args.json)
     return result
 
