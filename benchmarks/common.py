@@ -43,13 +43,17 @@ def time_call(fn: Callable[[], Any], repeats: int = 20, warmup: int = 2) -> dict
     }
 
 
-def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
-    """Jitted float32 (size x size) @ (size x size) throughput in GFLOP/s (2 size^3 flops a call)."""
+def matmul_gflops(size: int = 1024, repeats: int = 30, warmup: int = 10) -> float:
+    """Jitted float32 (size x size) @ (size x size) throughput in GFLOP/s (2 size^3 flops a call).
+
+    The median of ``repeats`` calls after ``warmup``: the first few calls of a process run up to
+    25 % slower (its heap and caches still filling), which two warm-up calls did not cover.
+    """
     key_a, key_b = jax.random.split(jax.random.PRNGKey(0))
     a = jax.random.normal(key_a, (size, size), jnp.float32)
     b = jax.random.normal(key_b, (size, size), jnp.float32)
     matmul = jax.jit(jnp.matmul)
-    timing = time_call(lambda: matmul(a, b), repeats=repeats, warmup=2)
+    timing = time_call(lambda: matmul(a, b), repeats=repeats, warmup=warmup)
     return 2.0 * size**3 / (timing["median_ms"] * 1e-3) / 1e9
 
 
