@@ -176,6 +176,8 @@ def run_notes(document: dict) -> str:
             f"{entry['epochs']} epochs, training {entry['train_seconds']:.1f} s in all; this run: "
             f"fit {wall['fit']:.1f} s, reconstruct {wall['reconstruct']:.1f} s, "
             f"evaluate {wall['evaluate']:.1f} s; {entry['num_failures']} failure(s)")
+        if "merged_from" in entry:
+            lines.append(f"  - merged from {entry['merged_from']}")
         for failure in entry["failures"]:
             lines.append(f"  - failed: object {failure['object_id']}, deformation "
                          f"{failure['deform_id']}: {failure['reason']}")
