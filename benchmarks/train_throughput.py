@@ -340,9 +340,10 @@ def main(argv=None) -> dict:
     virdo = bench_virdo(dataset, virdo_preset, virdo_paper, virdo_repeats, paper_repeats)
     result = {"machine": machine, "ssd": ssd, "virdo": virdo, "data": data_name, "quick": args.quick}
     if not (args.quick or args.no_baseline):
-        passed = [f"--{name.replace('_', '-')}={value}" for name, value in vars(args).items()
-                  if name in ("data", "repeats", "virdo_repeats", "virdo_paper_repeats") and value is not None]
-        result["system_allocator"] = system_allocator_baseline(passed)
+        forwarded = [f"--repeats={args.repeats}", f"--virdo-repeats={args.virdo_repeats}",
+                     f"--virdo-paper-repeats={args.virdo_paper_repeats}"]
+        result["system_allocator"] = system_allocator_baseline(
+            forwarded + ([f"--data={args.data}"] if args.data else []))
     print(f"data: {data_name} ({len(dataset)} scenes)")
     print(f"matmul reference: {machine['matmul_gflops']:.1f} GFLOP/s ({machine['cpu_count']} CPUs)")
     print(markdown_table(

@@ -19,10 +19,10 @@ neighbour. Every cloud must have at least one real point.
 
 ``near_chamfer_distance(a, b)`` is the training loss's fast form for clouds of
 up to a few thousand points: the whole distance grid in one fused pass over
-column slices, each point's neighbour found by one float-ordered integer minimum (the neighbour's index
-packed into the distances' lowest mantissa bits, since XLA:CPU runs ``argmin``
-about ten times slower than ``min``), and the squared distance to that
-neighbour recomputed exactly. The neighbour it picks may be any point within
+column slices, each point's neighbour found by one float-ordered integer
+minimum (the neighbour's index packed into the distances' lowest mantissa
+bits, since XLA:CPU runs ``argmin`` about ten times slower than ``min``), and
+the squared distance to that neighbour recomputed exactly. The neighbour it picks may be any point within
 a relative 2^(bits - 23) of the nearest distance (bits = the width of the
 largest index once b is padded to whole slices of ``_near_index``; 9 for 512
 points: 6e-5), so its value is at most that much above the exact one, and
@@ -166,7 +166,7 @@ def _near_index(a: jax.Array, b: jax.Array) -> jax.Array:
     b = jax.lax.stop_gradient(b)
     m = b.shape[0]
     width = max(8, -(-m // NEAR_SLICES))
-    padded = jnp.concatenate([b, jnp.broadcast_to(b[:1], (-m % width, b.shape[1]))])
+    padded = b if m % width == 0 else jnp.concatenate([b, jnp.broadcast_to(b[:1], (-m % width, b.shape[1]))])
     bits = max(1, (padded.shape[0] - 1).bit_length())
     low = (1 << bits) - 1
     best = None
