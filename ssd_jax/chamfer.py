@@ -22,11 +22,12 @@ up to a few thousand points: the whole distance grid in one fused pass over
 column slices, each point's neighbour found by one float-ordered integer
 minimum (the neighbour's index packed into the distances' lowest mantissa
 bits, since XLA:CPU runs ``argmin`` about ten times slower than ``min``), and
-the squared distance to that neighbour recomputed exactly. The neighbour it picks may be any point within
-a relative 2^(bits - 23) of the nearest distance (bits = the width of the
-largest index once b is padded to whole slices of ``_near_index``; 9 for 512
-points: 6e-5), so its value is at most that much above the exact one, and
-its gradient is the nearest-neighbour gradient of the point it picked.
+the squared distance to that neighbour recomputed exactly. The neighbour it
+picks may be any point within a relative 2^(bits - 23) of the nearest
+distance (bits = the width of the largest index once b is padded to whole
+slices of ``_near_index``; 9 for 512 points: 6e-5), so its value is at most
+that much above the exact one, and its gradient is the nearest-neighbour
+gradient of the point it picked.
 
 ``chamfer_distance_kdtree(a, b)`` is the same distance for evaluation, on the
 host: exact nearest neighbours from a k-d tree (SciPy) in float64, no

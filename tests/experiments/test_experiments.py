@@ -193,6 +193,18 @@ def test_failures_are_listed_and_counted(oracle_results):
     assert f"({len(failed_ids)} failed)" in (out / "table.md").read_text()
 
 
+def test_run_notes_name_where_a_merged_entry_came_from(oracle_results):
+    _, _, documents = oracle_results
+    document = documents["direction"]
+    merged = {**document, "methods": {**document["methods"],
+                                      "virdo": {**document["methods"]["virdo"], "merged_from": "run X"}}}
+    lines = tables.run_notes(merged).splitlines()
+    assert lines.count("  - merged from run X") == 1
+    virdo_line = next(i for i, line in enumerate(lines) if line.startswith("- VIRDO"))
+    assert lines[virdo_line + 1] == "  - merged from run X"  # under its method, before its failures
+    assert "merged from" not in tables.run_notes(document)
+
+
 def test_shape_recon_reports_nominal_and_deformed_apart(oracle_results):
     root, dataset, documents = oracle_results
     document = documents["known"]
