@@ -13,7 +13,8 @@ The adaptation's settings are chosen on a validation scene carved out of the
 split's own training scenes, never on its test scenes: the last of the
 target's k deformed training scenes is held out, each of ``CANDIDATES`` (the
 code alone, then the code followed by fine-tuning every parameter for a few
-hundred steps at two rates) adapts to the other k scenes, and the one with
+hundred steps at two rates, or every parameter but the force encoder's at a
+higher rate) adapts to the other k scenes, and the one with
 the lowest Chamfer distance on the held-out scene adapts to all k + 1. With
 k = 0 there is nothing to hold out and the code alone is fitted. Retraining is the ordinary
 ``object_gen`` run of the same split (its metrics.json in
@@ -36,8 +37,11 @@ from ssd_jax import methods, scoring, sim, training
 from ssd_jax.data import Dataset
 from ssd_jax.data.splits import Split
 from ssd_jax.io import markdown_table, write_json, write_text
+from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
 
+
+NO_FORCE_ENCODER = ("alpha", "hyper", "od")  # fine-tuned parts with the force encoder frozen
 
 CANDIDATES = (  # the adaptations the validation scene chooses among
     AdaptConfig(),
@@ -45,7 +49,16 @@ CANDIDATES = (  # the adaptations the validation scene chooses among
     AdaptConfig(finetune_steps=200, finetune_lr=1e-4),
     AdaptConfig(finetune_steps=600, finetune_lr=1e-5),
     AdaptConfig(finetune_steps=600, finetune_lr=1e-4),
+    # The force encoder's gradient is about half of a step's time (benchmarks.train_throughput):
+    # frozen, twice the steps cost about the same.
+    AdaptConfig(finetune_steps=600, finetune_lr=3e-4, finetune_parts=NO_FORCE_ENCODER),
+    AdaptConfig(finetune_steps=1200, finetune_lr=3e-4, finetune_parts=NO_FORCE_ENCODER),
 )
+
+
+def config_fields(config: AdaptConfig) -> dict:
+    """An AdaptConfig as the JSON it is saved as (the parts as a list)."""
+    return {**dataclasses.asdict(config), "finetune_parts": list(config.finetune_parts)}
 
 
 def validation_cd(base, nominal, deformed, held_out, config: AdaptConfig, eval_points: int) -> float | None:
@@ -63,7 +76,7 @@ def choose_adaptation(base, nominal, deformed, eval_points: int) -> tuple[AdaptC
     if not deformed:
         return AdaptConfig(), {"held_out": None, "candidates": []}
     held_out, rest = deformed[-1], list(deformed[:-1])
-    tried = [{"config": dataclasses.asdict(candidate),
+    tried = [{"config": config_fields(candidate),
               "validation_cd": validation_cd(base, nominal, rest, held_out, candidate, eval_points)}
              for candidate in CANDIDATES]
     scored = [(entry["validation_cd"], k) for k, entry in enumerate(tried) if entry["validation_cd"] is not None]
@@ -110,29 +123,45 @@ def render_table(document: dict) -> str:
             f"{document['num_test_scenes']}.\n\n" + markdown_table(header, [cells]) + "\n")
 
 
-def fitted_text(config: dict) -> str:
-    """What an adaptation fitted, for the report: 'code only' or 'code, then N steps at LR'."""
+def parts_text(config: dict) -> str:
+    """Which parameters an adaptation's fine-tuning fits: 'every parameter' or 'every parameter but
+    the force encoder' or the parts' names (configs saved before ``finetune_parts`` fitted all)."""
+    parts = set(config.get("finetune_parts", ssd_model.PARTS))
+    if parts == set(ssd_model.PARTS):
+        return "every parameter"
+    if parts == set(NO_FORCE_ENCODER):
+        return "every parameter but the force encoder"
+    return ", ".join(part for part in ssd_model.PARTS if part in parts)
+
+
+def steps_text(config: dict) -> str:
+    """A fine-tuning's 'N fine-tuning steps at LR' (and the parts, unless every parameter)."""
     if not config["finetune_steps"]:
-        return "code only"
-    return f"code, then {config['finetune_steps']} steps at {config['finetune_lr']:g}"
+        return "0 fine-tuning steps"
+    parts = parts_text(config)
+    return (f"{config['finetune_steps']} fine-tuning steps at {config['finetune_lr']:g}"
+            + ("" if parts == "every parameter" else f" ({parts})"))
+
+
+def fitted_text(config: dict) -> str:
+    """What an adaptation fitted, for the report: 'code only' or 'code, then N fine-tuning steps at LR'."""
+    return "code, then " + steps_text(config) if config["finetune_steps"] else "code only"
 
 
 def finetune_text(config: dict) -> str:
-    """', then N on every parameter at LR' for an adaptation that fine-tunes, else ''."""
+    """', then N on PARTS at LR' for an adaptation that fine-tunes, else ''."""
     if not config["finetune_steps"]:
         return ""
-    return f", then {config['finetune_steps']} on every parameter at {config['finetune_lr']:g}"
+    return f", then {config['finetune_steps']} on {parts_text(config)} at {config['finetune_lr']:g}"
 
 
 def validation_text(validation: dict | None) -> str:
     """The table's sentence on how the adaptation was chosen."""
     if not validation or not validation["candidates"]:
         return "No deformed training scene to validate on: the code alone. "
-    tried = "; ".join(
-        f"{c['config']['finetune_steps']} fine-tuning steps"
-        f"{' at ' + format(c['config']['finetune_lr'], 'g') if c['config']['finetune_steps'] else ''}: "
-        + (f"{c['validation_cd']:.4f}" if c["validation_cd"] is not None else "failed")
-        for c in validation["candidates"])
+    tried = "; ".join(f"{steps_text(c['config'])}: "
+                      + (f"{c['validation_cd']:.4f}" if c["validation_cd"] is not None else "failed")
+                      for c in validation["candidates"])
     return (f"Chosen on the held-out training scene {validation['held_out']} (CD x 1e3, adapted to the other "
             f"training scenes; {validation['seconds']:.0f} s): {tried}. ")
 
@@ -167,7 +196,7 @@ def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dat
         document = {
             **adapt_identity, "units": scoring.UNITS, "methods": {"ssd": entry},
             "adaptation": {"adapt_seconds": adapt_seconds, "base_train_seconds": float(base.train_seconds),
-                           "adapt_config": dataclasses.asdict(chosen),
+                           "adapt_config": config_fields(chosen),
                            "validation": {**validation, "seconds": choose_seconds},
                            "retraining": retraining_entry(retrain_dir, identity)},
             "eval": {"num_points": settings.preset.eval_points, "seed": scoring.EVAL_SEED,

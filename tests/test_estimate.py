@@ -28,7 +28,7 @@ from ssd_jax.data import DataError, Dataset, Scene, partial, save
 from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as ssd_configs
 from ssd_jax.ssd import model as ssd_model
-from ssd_jax.ssd.adapt import adapt
+from ssd_jax.ssd.adapt import AdaptConfig, adapt
 from tests.helpers import make_forces, make_sphere_scene
 
 ssd_estimate = importlib.import_module("ssd_jax.ssd.estimate")
@@ -121,6 +121,21 @@ def test_adapt_fits_the_code_of_a_new_object_with_the_networks_frozen():
     assert adapted.extras["trained_objects"] == {0, 1} and 1 in adapted.extras["trivial_contacts"]
     mesh = methods.get("ssd").render(adapted, 1, None, np.zeros(3))
     np.testing.assert_allclose(mesh.vertices[:, 2], 0.25, atol=0.01)
+
+
+def test_adapt_fine_tunes_only_the_parts_it_names():
+    model = plane_ssd(height_from="object code")
+    config = AdaptConfig(code_steps=20, finetune_steps=5, finetune_lr=1e-3, finetune_parts=("alpha", "hyper", "od"))
+    adapted = adapt(model, plane_scene(1, None, 0.25), [plane_scene(1, 7, 0.25)], config)
+    unchanged = lambda part: all(jax.tree_util.tree_leaves(  # noqa: E731
+        jax.tree_util.tree_map(np.array_equal, model.params[part], adapted.params[part])))
+    assert unchanged("force") and not unchanged("hyper") and not unchanged("od")
+
+
+@pytest.mark.parametrize("parts", [(), ("alpha", "alpha"), ("alpha", "decoder"), ["alpha"]])
+def test_adapt_config_refuses_unknown_or_repeated_parts(parts):
+    with pytest.raises(ValueError, match="finetune_parts"):
+        AdaptConfig(finetune_parts=parts)
 
 
 @pytest.mark.parametrize("scenes, message", [
@@ -285,6 +300,8 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     row = next(line for line in report.build_report(tmp_path).splitlines() if line.startswith("| 1 | 2 |"))
     cells = [cell.strip() for cell in row.split("|")]
     chosen = document["adaptation"]["adapt_config"]
-    fitted = (f"code, then {chosen['finetune_steps']} steps at {chosen['finetune_lr']:g}"
-              if chosen["finetune_steps"] else "code only")
+    parts = {("alpha", "force", "hyper", "od"): "",
+             ("alpha", "hyper", "od"): " (every parameter but the force encoder)"}
+    fitted = (f"code, then {chosen['finetune_steps']} fine-tuning steps at {chosen['finetune_lr']:g}"
+              f"{parts[tuple(chosen['finetune_parts'])]}" if chosen["finetune_steps"] else "code only")
     assert cells[3] == fitted and cells[4].startswith(f"{entry['cd_mean']:.4g}") and "not run" in row

@@ -6,8 +6,9 @@ The trained SSD's force encoder, hyper-network and OD stay as they are; the
 new object gets a code row (started at the mean of the trained codes) and
 only that row is fitted by Adam on the SSD loss over its scenes (the nominal
 one and any deformed ones, every scene in every step, fresh point draws each
-step). ``AdaptConfig.finetune_steps`` optionally follows with steps on every
-parameter over the same scenes, at a small rate. The nominal scene's contact
+step). ``AdaptConfig.finetune_steps`` optionally follows with steps on the
+parts named by ``finetune_parts`` (default every parameter: alpha, the force
+encoder, Psi and OD) over the same scenes, at a small rate. The nominal scene's contact
 patch follows training's rule (``train.trivial_contacts``) at the trained
 patches' size. The adapted model renders the new object like any trained
 one; its ``train_seconds`` is the adaptation's wall time.
@@ -40,6 +41,7 @@ class AdaptConfig:
     code_lr: float = 1e-2  # their rate
     finetune_steps: int = 0  # then Adam steps on every parameter (0: none)
     finetune_lr: float = 1e-5  # their rate
+    finetune_parts: tuple[str, ...] = ssd_model.PARTS  # the parameters they fit (``model.PARTS``)
     seed: int = 0  # the point draws
 
     def __post_init__(self):
@@ -48,6 +50,11 @@ class AdaptConfig:
                 raise ValueError(f"AdaptConfig.{name} must be an integer >= 0, got {getattr(self, name)!r}")
         if not (self.code_lr > 0 and self.finetune_lr > 0):
             raise ValueError("AdaptConfig: code_lr and finetune_lr must be > 0")
+        parts = self.finetune_parts
+        if (not isinstance(parts, tuple) or not parts or len(set(parts)) != len(parts)
+                or not set(parts) <= set(ssd_model.PARTS)):
+            raise ValueError(f"AdaptConfig.finetune_parts must be distinct names of {ssd_model.PARTS}, "
+                             f"got {parts!r}")
 
 
 def adaptation_set(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[Scene]) -> Dataset:
@@ -75,17 +82,22 @@ def with_code_row(params: dict, object_id: int, trained_objects) -> dict:
     return {**params, "alpha": grown.at[object_id].set(start)}
 
 
-@functools.partial(jax.jit, static_argnames=("config", "steps", "learning_rate", "code_only"))
+@functools.partial(jax.jit, static_argnames=("config", "steps", "learning_rate", "parts"))
 def _fit(params: dict, batch: dict, key: jax.Array, object_id: jax.Array, config: SSDConfig, steps: int,
-         learning_rate: float, code_only: bool) -> tuple[dict, jax.Array]:
-    """``steps`` Adam steps on the batch's SSD loss: on alpha[object_id] alone, or on every parameter."""
+         learning_rate: float, parts: tuple[str, ...] | None) -> tuple[dict, jax.Array]:
+    """``steps`` Adam steps on the batch's SSD loss: on alpha[object_id] alone (``parts`` None), or on
+    the named parts of the parameters (``model.PARTS``), the others frozen."""
     optimizer = optax.adam(learning_rate)
 
-    def loss(trainable, step_key):
-        full = ({**params, "alpha": params["alpha"].at[object_id].set(trainable)} if code_only else trainable)
-        return batch_loss(config, full, batch, step_key)[0]
+    def full(trainable):
+        if parts is None:
+            return {**params, "alpha": params["alpha"].at[object_id].set(trainable)}
+        return {**params, **trainable}
 
-    start = params["alpha"][object_id] if code_only else params
+    def loss(trainable, step_key):
+        return batch_loss(config, full(trainable), batch, step_key)[0]
+
+    start = params["alpha"][object_id] if parts is None else {part: params[part] for part in parts}
 
     def step(carry, step_key):
         trainable, state = carry
@@ -94,8 +106,7 @@ def _fit(params: dict, batch: dict, key: jax.Array, object_id: jax.Array, config
         return (optax.apply_updates(trainable, updates), state), value
 
     (trained, _), losses = jax.lax.scan(step, (start, optimizer.init(start)), jax.random.split(key, steps))
-    fitted = {**params, "alpha": params["alpha"].at[object_id].set(trained)} if code_only else trained
-    return fitted, losses
+    return full(trained), losses
 
 
 def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[Scene] = (),
@@ -117,10 +128,10 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
     params = with_code_row(model.params, object_id, model.extras["trained_objects"])
     if config.code_steps:
         params, _ = _fit(params, batch, key, jnp.int32(object_id), model.config, config.code_steps,
-                         config.code_lr, True)
+                         config.code_lr, None)
     if config.finetune_steps:
         params, _ = _fit(params, batch, jax.random.fold_in(key, 1), jnp.int32(object_id), model.config,
-                         config.finetune_steps, config.finetune_lr, False)
+                         config.finetune_steps, config.finetune_lr, config.finetune_parts)
     jax.block_until_ready(params)
     return dataclasses.replace(
         model, params=params, num_params=ssd_model.count_params(params)["total"],
