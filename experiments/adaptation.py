@@ -49,8 +49,8 @@ CANDIDATES = (  # the adaptations the validation scene chooses among
     AdaptConfig(finetune_steps=200, finetune_lr=1e-4),
     AdaptConfig(finetune_steps=600, finetune_lr=1e-5),
     AdaptConfig(finetune_steps=600, finetune_lr=1e-4),
-    # The force encoder's gradient is about half of a step's time (benchmarks.train_throughput):
-    # frozen, twice the steps cost about the same.
+    # With the force encoder frozen a step skips its backward pass: 1,200 such steps took about
+    # as long as 600 of every parameter (k = 3's validation: 26 s against 33 s, compiling included).
     AdaptConfig(finetune_steps=600, finetune_lr=3e-4, finetune_parts=NO_FORCE_ENCODER),
     AdaptConfig(finetune_steps=1200, finetune_lr=3e-4, finetune_parts=NO_FORCE_ENCODER),
 )

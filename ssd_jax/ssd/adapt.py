@@ -39,7 +39,7 @@ class AdaptConfig:
 
     code_steps: int = 300  # Adam steps on the new object's code
     code_lr: float = 1e-2  # their rate
-    finetune_steps: int = 0  # then Adam steps on every parameter (0: none)
+    finetune_steps: int = 0  # then Adam steps on the ``finetune_parts`` (0: none)
     finetune_lr: float = 1e-5  # their rate
     finetune_parts: tuple[str, ...] = ssd_model.PARTS  # the parameters they fit (``model.PARTS``)
     seed: int = 0  # the point draws
