@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from ssd_jax.data import DataError
+
 REGISTRY = {
     "ssd": "ssd_jax.ssd",
     "virdo": "ssd_jax.virdo",
@@ -126,6 +128,20 @@ def finite_or_failure(result, object_id: int, deform_id: int | None):
             return ReconstructionFailure(object_id, deform_id, f"non-finite {name} ({bad} non-finite "
                                          f"coordinates of {np.size(array)})")
     return result
+
+
+def check_new_object(trained_objects, nominal_scene, deformed_scenes) -> None:
+    """Refuses (``DataError``) what is not one new object for an ``adapt``: ``nominal_scene`` must be
+    nominal and of an object outside ``trained_objects``, each of ``deformed_scenes`` a deformation of
+    the same object."""
+    if not nominal_scene.is_nominal:
+        raise DataError(f"{nominal_scene.label}: adapt needs the new object's nominal scene first")
+    object_id = nominal_scene.object_id
+    if object_id in trained_objects:
+        raise DataError(f"object {object_id} already has a trained code; adapt is for a new object")
+    for scene in deformed_scenes:
+        if scene.is_nominal or scene.object_id != object_id:
+            raise DataError(f"{scene.label}: the deformed scenes must be object {object_id}'s, not nominal")
 
 
 def objects_without_training(train, test) -> tuple[int, ...]:

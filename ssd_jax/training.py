@@ -44,6 +44,8 @@ API (stable; every method builds on it):
     load_saved_config(run_dir) -> dict
     check_run_dir(run_dir, config, resume)      raises where run_training would refuse
     with run_dir_lock(run_dir): ...             the lock run_training holds (re-entrant)
+    codes = with_new_code_row(codes, id, trained) a new object's code row (the trained rows' mean),
+                                                to fit with the networks frozen (each method's adapt)
 
 Data parallelism (one process, or several joined by ``ssd_jax.distributed``):
 
@@ -184,6 +186,16 @@ class TrainingResult:
     train_seconds: float  # wall time of the kept steps, summed over sessions
     steps: int  # optimiser steps in the final state
     epochs: float  # steps / steps_per_epoch (NaN when steps_per_epoch is unknown)
+
+
+def with_new_code_row(codes: jax.Array, object_id: int, trained_objects) -> jax.Array:
+    """A code table (n, d) with a row for ``object_id`` (grown to ``object_id + 1`` rows if needed),
+    set to the mean of the ``trained_objects``' rows: a new object's starting code when it is
+    fitted with the networks frozen (rows of objects never trained keep their values and stay out)."""
+    rows = max(codes.shape[0], object_id + 1)
+    grown = jnp.zeros((rows, codes.shape[1]), codes.dtype).at[: codes.shape[0]].set(codes)
+    start = jnp.mean(codes[jnp.asarray(sorted(trained_objects), jnp.int32)], axis=0)
+    return grown.at[object_id].set(start)
 
 
 def create_state(params: Any, optimizer: optax.GradientTransformation, seed: int) -> TrainState:

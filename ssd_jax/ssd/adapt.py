@@ -25,8 +25,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from ssd_jax.data import DataError, Dataset, Scene
-from ssd_jax.methods import TrainedModel
+from ssd_jax import training
+from ssd_jax.data import Dataset, Scene
+from ssd_jax.methods import TrainedModel, check_new_object
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.config import SSDConfig
 from ssd_jax.ssd.reconstruct import template_of
@@ -59,27 +60,15 @@ class AdaptConfig:
 
 def adaptation_set(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[Scene]) -> Dataset:
     """The new object's scenes as a Dataset, refused (DataError) unless they fit an adaptation."""
-    if not nominal_scene.is_nominal:
-        raise DataError(f"{nominal_scene.label}: adapt needs the new object's nominal scene first")
-    object_id = nominal_scene.object_id
-    if object_id in model.extras["trained_objects"]:
-        raise DataError(f"object {object_id} already has a trained code; adapt is for a new object")
-    for scene in deformed_scenes:
-        if scene.is_nominal or scene.object_id != object_id:
-            raise DataError(f"{scene.label}: the deformed scenes must be object {object_id}'s, not nominal")
+    check_new_object(model.extras["trained_objects"], nominal_scene, deformed_scenes)
     dataset = Dataset((nominal_scene, *deformed_scenes))
     check_training_set(dataset)
     return dataset
 
 
 def with_code_row(params: dict, object_id: int, trained_objects) -> dict:
-    """``params`` with an ``alpha`` row for ``object_id`` (grown if needed), set to the mean of the
-    ``trained_objects``' codes (rows of objects never trained keep their initial values and stay out)."""
-    alpha = params["alpha"]
-    rows = max(alpha.shape[0], object_id + 1)
-    grown = jnp.zeros((rows, alpha.shape[1]), alpha.dtype).at[: alpha.shape[0]].set(alpha)
-    start = jnp.mean(alpha[jnp.asarray(sorted(trained_objects), jnp.int32)], axis=0)
-    return {**params, "alpha": grown.at[object_id].set(start)}
+    """``params`` with an ``alpha`` row for ``object_id`` (``training.with_new_code_row``)."""
+    return {**params, "alpha": training.with_new_code_row(params["alpha"], object_id, trained_objects)}
 
 
 @functools.partial(jax.jit, static_argnames=("config", "steps", "learning_rate", "parts"))

@@ -155,11 +155,12 @@ def main_loss(
     trainable: Params, frozen: Params, batch: SceneBatch, config: VirdoConfig
 ) -> tuple[jax.Array, dict]:
     """Stage 2 on a deformed scene. trainable: {'force_net', 'deform_net'};
-    frozen: {'object_codes', 'object_net'} (no gradient reaches them)."""
+    frozen: {'object_codes', 'object_net'} (no gradient reaches them). A new object's adaptation
+    (``ssd_jax.virdo.adapt``) passes 'object_codes' among the trainable parts instead."""
     weights = config.pretrain
     frozen = jax.lax.stop_gradient(frozen)
     params = {**frozen, **trainable}
-    object_code = frozen["object_codes"][batch.object_index]
+    object_code = params["object_codes"][batch.object_index]
     force_code, contact_code = model.force_code(
         params, batch.contact, batch.contact_mask, batch.force
     )
