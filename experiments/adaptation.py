@@ -39,6 +39,7 @@ from ssd_jax.data.splits import Split
 from ssd_jax.io import markdown_table, write_json, write_text
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
+from ssd_jax.virdo import adapt as virdo_adapt
 
 
 NO_FORCE_ENCODER = ("alpha", "hyper", "od")  # fine-tuned parts with the force encoder frozen
@@ -56,9 +57,10 @@ CANDIDATES = (  # the adaptations the validation scene chooses among
 )
 
 
-def config_fields(config: AdaptConfig) -> dict:
-    """An AdaptConfig as the JSON it is saved as (the parts as a list)."""
-    return {**dataclasses.asdict(config), "finetune_parts": list(config.finetune_parts)}
+def config_fields(config) -> dict:
+    """An adaptation's config (SSD's or VIRDO's AdaptConfig) as the JSON it is saved as (tuples as lists)."""
+    return {name: list(value) if isinstance(value, tuple) else value
+            for name, value in dataclasses.asdict(config).items()}
 
 
 def validation_cd(base, nominal, deformed, held_out, config: AdaptConfig, eval_points: int) -> float | None:
@@ -89,19 +91,21 @@ def base_split(dataset: Dataset, target: int) -> Split:
     return Split(train=Dataset(tuple(s for s in dataset if s.object_id != target)), test=Dataset(()))
 
 
-def retraining_entry(out_dir: Path, identity: dict) -> dict | None:
-    """SSD's entry of the ordinary object_gen run of the same split in ``out_dir``, or None if absent."""
+def retraining_entry(out_dir: Path, identity: dict, method: str = "ssd") -> dict | None:
+    """``method``'s entry of the ordinary object_gen run of the same split in ``out_dir``, or None if
+    absent."""
     document = common.harness_document(out_dir / common.METRICS_FILE)
-    if document is None or common.identity_differences(document, identity) or "ssd" not in document["methods"]:
+    if document is None or common.identity_differences(document, identity) or method not in document["methods"]:
         return None
-    entry = document["methods"]["ssd"]
+    entry = document["methods"][method]
     return {"cd_mean": entry["cd_mean"], "cd_std": entry["cd_std"], "train_seconds": entry["train_seconds"],
             "num_failures": entry["num_failures"], "source": str(Path(out_dir.name) / common.METRICS_FILE)}
 
 
 def render_table(document: dict) -> str:
     """table.md: the adaptation's CD and seconds beside retraining's."""
-    adapted, facts = document["methods"]["ssd"], document["adaptation"]
+    method = adapted_method(document)
+    adapted, facts = document["methods"][method], document["adaptation"]
     retrain, config = facts["retraining"], facts["adapt_config"]
     scored = lambda entry: (f"{entry['cd_mean']:.4f} ± {entry['cd_std']:.4f}"  # noqa: E731
                             if entry["cd_mean"] is not None else "all failed")
@@ -115,12 +119,21 @@ def render_table(document: dict) -> str:
                   f"{ratio} in {100 * facts['adapt_seconds'] / retrain['train_seconds']:.1f} % of the time"]
     header = ["k", "adapted CD x 1e3", "adaptation", "retrained CD x 1e3", "retraining", "adapted / retrained"]
     return (f"# A new object without retraining: target {document['options']['target']}, k = "
-            f"{document['options'].get('k', 0)}\n\nSSD trained once without the target (base run: "
+            f"{document['options'].get('k', 0)}\n\n{DISPLAY[method]} trained once without the target (base run: "
             f"{facts['base_train_seconds']:.0f} s), then the target's code fitted to its k + 1 training scenes "
             f"({config['code_steps']} Adam steps at {config['code_lr']:g}"
             f"{finetune_text(config)}"
-            "), against retraining on the split. " + validation_text(facts.get("validation")) + "Test scenes: "
+            "), against retraining on the split. " + validation_text(facts.get("validation"), method) + "Test scenes: "
             f"{document['num_test_scenes']}.\n\n" + markdown_table(header, [cells]) + "\n")
+
+
+DISPLAY = {"ssd": "SSD", "virdo": "VIRDO"}  # the methods that adapt, as the tables name them
+
+
+def adapted_method(document: dict) -> str:
+    """The method an adaptation document holds (its one entry under ``methods``)."""
+    (method,) = document["methods"]
+    return method
 
 
 def parts_text(config: dict) -> str:
@@ -136,7 +149,7 @@ def parts_text(config: dict) -> str:
 
 def steps_text(config: dict) -> str:
     """A fine-tuning's 'N fine-tuning steps at LR' (and the parts, unless every parameter)."""
-    if not config["finetune_steps"]:
+    if not config.get("finetune_steps"):
         return "0 fine-tuning steps"
     parts = parts_text(config)
     return (f"{config['finetune_steps']} fine-tuning steps at {config['finetune_lr']:g}"
@@ -145,18 +158,20 @@ def steps_text(config: dict) -> str:
 
 def fitted_text(config: dict) -> str:
     """What an adaptation fitted, for the report: 'code only' or 'code, then N fine-tuning steps at LR'."""
-    return "code, then " + steps_text(config) if config["finetune_steps"] else "code only"
+    return "code, then " + steps_text(config) if config.get("finetune_steps") else "code only"
 
 
 def finetune_text(config: dict) -> str:
     """', then N on PARTS at LR' for an adaptation that fine-tunes, else ''."""
-    if not config["finetune_steps"]:
+    if not config.get("finetune_steps"):
         return ""
     return f", then {config['finetune_steps']} on {parts_text(config)} at {config['finetune_lr']:g}"
 
 
-def validation_text(validation: dict | None) -> str:
-    """The table's sentence on how the adaptation was chosen."""
+def validation_text(validation: dict | None, method: str = "ssd") -> str:
+    """The table's sentence on how ``method``'s adaptation was chosen."""
+    if method != "ssd":
+        return f"The code alone ({DISPLAY[method]}'s networks are not fine-tuned). "
     if not validation or not validation["candidates"]:
         return "No deformed training scene to validate on: the code alone. "
     tried = "; ".join(f"{steps_text(c['config'])}: "
@@ -166,39 +181,52 @@ def validation_text(validation: dict | None) -> str:
             f"training scenes; {validation['seconds']:.0f} s): {tried}. ")
 
 
+def adapt_run(method: str, base, nominal, deformed, eval_points: int) -> tuple[object, object, dict, float, float]:
+    """(adapted model, chosen config, validation facts, choosing seconds, adaptation seconds): SSD
+    chooses among ``CANDIDATES`` on a held-out training scene; VIRDO fits the code alone."""
+    started = time.perf_counter()
+    if method == "ssd":
+        chosen, validation = choose_adaptation(base, nominal, deformed, eval_points)
+        adapt_fn = adapt
+    else:
+        chosen, validation = virdo_adapt.AdaptConfig(), {"held_out": None, "candidates": []}
+        adapt_fn = virdo_adapt.adapt
+    choose_seconds = time.perf_counter() - started
+    started = time.perf_counter()
+    adapted = adapt_fn(base, nominal, deformed, chosen)
+    return adapted, chosen, validation, choose_seconds, time.perf_counter() - started
+
+
 def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dataset,
-        settings: common.Settings, out_dir: Path, base_dir: Path, retrain_dir: Path) -> dict:
-    """Adapts the base run to split k's target, scores it, writes ``out_dir``; returns the document."""
+        settings: common.Settings, out_dir: Path, base_dir: Path, retrain_dir: Path, method: str = "ssd") -> dict:
+    """Adapts ``method``'s base run to split k's target, scores it, writes ``out_dir``; returns the
+    document."""
     identity = {"experiment": "object_gen", "split": split_name, "options": options,
                 "preset": settings.preset.name, "seed": settings.seed,
                 "data": sim.portable_data_path(settings.data_path)}
     adapt_identity = {**identity, "experiment": "object_gen_adapt"}
-    ssd = methods.get("ssd")
+    module = methods.get(method)
     with training.run_dir_lock(out_dir):
         common.check_output_folder(out_dir, adapt_identity, (), split.test.scenes, settings.fresh)
-        base, _ = common.fit_method(ssd, base_split(dataset, target), settings, base_dir / "runs" / "ssd")
+        base, _ = common.fit_method(module, base_split(dataset, target), settings, base_dir / "runs" / method)
         target_scenes = [s for s in split.train if s.object_id == target]
         nominal = next(s for s in target_scenes if s.is_nominal)
         deformed = [s for s in target_scenes if not s.is_nominal]
-        started = time.perf_counter()
-        chosen, validation = choose_adaptation(base, nominal, deformed, settings.preset.eval_points)
-        choose_seconds = time.perf_counter() - started
-        started = time.perf_counter()
-        adapted = adapt(base, nominal, deformed, chosen)
-        adapt_seconds = time.perf_counter() - started
+        adapted, chosen, validation, choose_seconds, adapt_seconds = adapt_run(
+            method, base, nominal, deformed, settings.preset.eval_points)
         scenes = list(split.test.scenes)
-        outputs, _ = common.reconstruct_scenes(ssd, adapted, scenes, settings.progress)
+        outputs, _ = common.reconstruct_scenes(module, adapted, scenes, settings.progress)
         per_scene, failures = scoring.score_all(outputs, scenes, settings.preset.eval_points, scoring.EVAL_SEED)
         entry = {**scoring.summary(per_scene, failures), "per_scene": per_scene, "failures": failures,
                  "num_test_scenes": len(scenes), "params": int(adapted.num_params),
                  "train_seconds": float(adapt_seconds), "epochs": 0, "preset": settings.preset.name,
-                 "run_dir": str(Path("..") / base_dir.name / "runs" / "ssd")}
+                 "run_dir": str(Path("..") / base_dir.name / "runs" / method)}
         document = {
-            **adapt_identity, "units": scoring.UNITS, "methods": {"ssd": entry},
+            **adapt_identity, "units": scoring.UNITS, "methods": {method: entry},
             "adaptation": {"adapt_seconds": adapt_seconds, "base_train_seconds": float(base.train_seconds),
                            "adapt_config": config_fields(chosen),
                            "validation": {**validation, "seconds": choose_seconds},
-                           "retraining": retraining_entry(retrain_dir, identity)},
+                           "retraining": retraining_entry(retrain_dir, identity, method)},
             "eval": {"num_points": settings.preset.eval_points, "seed": scoring.EVAL_SEED,
                      "fscore_taus": list(scoring.FSCORE_TAUS)},
             "num_train_scenes": len(split.train.scenes), "num_test_scenes": len(scenes), "figures": [],

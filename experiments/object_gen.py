@@ -11,10 +11,11 @@ training; the others in test). The paper's target is object 2;
                                      [--method ssd|virdo|all] [--preset paper|cpu|smoke]
                                      [--data PATH] [--out DIR] [--seed N] [--fresh]
 
-``--adapt`` (SSD) does not retrain: SSD trained once without the target
-learns only the target's code from the split's training scenes of it
-(``experiments.adaptation``), written to ``<stem>_adapt`` beside the
-retrained run it is compared with.
+``--adapt`` (``--method ssd`` or ``virdo``) does not retrain: the method trained
+once without the target learns the target's code from the split's training
+scenes of it (``experiments.adaptation``; SSD may then fine-tune), written to
+``<stem>_adapt`` (SSD) or ``<stem>_adapt_virdo`` beside the retrained run it
+is compared with.
 
 Writes by default ``results/object_gen/no_deformed`` (k = 0) or
 ``results/object_gen/k<k>`` for the paper's target; another target T goes to
@@ -33,6 +34,7 @@ from ssd_jax import methods
 
 EXPERIMENT = "object_gen"
 KS = (0,) + paper_numbers.TABLE_III_KS
+ADAPT_FOLDERS = {"ssd": "_adapt", "virdo": "_adapt_virdo"}  # --adapt's folder: the run's name + this
 
 
 def split_name(k: int) -> str:
@@ -81,12 +83,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="target object id, or 'all' (default: the preset's, object 2 "
                              "as in the paper; object 1 on the smoke data)")
     parser.add_argument("--adapt", action="store_true",
-                        help="SSD without retraining: fit only the target's code to a model trained without it, "
-                             "beside the retrained run of --out (experiments.adaptation)")
+                        help="SSD or VIRDO without retraining: fit the target's code to a model trained without "
+                             "it, beside the retrained run of --out (experiments.adaptation)")
     common.add_common_options(parser)
     args = parser.parse_args(argv)
-    if args.adapt and args.method != "ssd":
-        parser.error(f"--adapt is SSD's; got --method {args.method}")
+    if args.adapt and args.method not in ADAPT_FOLDERS:
+        parser.error(f"--adapt takes --method {' or '.join(ADAPT_FOLDERS)}; got --method {args.method}")
     settings = common.settings_from_args(args)
     dataset = common.load_dataset(settings.data_path)
     target = settings.preset.target if args.target is None else args.target
@@ -111,9 +113,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if args.adapt:
             target_id = options["target"]
             base = "adapt_base" if target_id == paper_numbers.PAPER_TARGET_OBJECT else f"adapt_base_target{target_id}"
+            adapt_dir = out_dir.with_name(out_dir.name + ADAPT_FOLDERS[args.method])
             documents.append(adaptation.run(args.k, target_id, split, split_name(args.k), options, dataset, settings,
-                                            out_dir.with_name(out_dir.name + "_adapt"), out_dir.parent / base,
-                                            out_dir))
+                                            adapt_dir, out_dir.parent / base, out_dir, args.method))
             continue
         document = common.run_split(EXPERIMENT, split_name(args.k), split, settings, out_dir,
                                     options, render_table=render_table)

@@ -233,26 +233,31 @@ def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
     for path, document in select(found, "state_estimation"):
         table = state_estimation.render_table(document).split("\n", 1)[1]  # without its title
         lines += [f"## State estimation, {document['split']} split (`{path.parent}`)\n", table]
-    adapted = sorted(select(found, "object_gen_adapt"), key=lambda item: (item[1]["options"]["target"],
-                                                                        object_gen_k(item[1])))
+    methods_order = list(adaptation.DISPLAY)
+    adapted = sorted(select(found, "object_gen_adapt"),
+                     key=lambda item: (methods_order.index(adaptation.adapted_method(item[1])),
+                                       item[1]["options"]["target"], object_gen_k(item[1])))
     if adapted:
         rows = []
         for path, document in adapted:
-            entry, facts = document["methods"]["ssd"], document["adaptation"]
+            method = adaptation.adapted_method(document)
+            entry, facts = document["methods"][method], document["adaptation"]
             retrain = facts["retraining"] or {}
             fitted = adaptation.fitted_text(facts["adapt_config"])
             validation = facts.get("validation")
             chosen_by = f"{validation['seconds']:.0f}" if validation and validation["candidates"] else "-"
-            rows.append([str(document["options"]["target"]), str(object_gen_k(document)), fitted,
+            rows.append([adaptation.DISPLAY[method], str(document["options"]["target"]), str(object_gen_k(document)),
+                         fitted,
                          tables.fmt_ours(entry), f"{facts['adapt_seconds']:.1f}", chosen_by,
                          tables.fmt_ours(retrain) if retrain else "not run",
                          f"{retrain['train_seconds']:.0f}" if retrain else "-", f"`{path.parent}`"])
         lines += ["## A new object without retraining (`object_gen --adapt`)\n",
-                  "SSD trained once without the target, then the target's code fitted to its k + 1 "
-                  "training scenes and, where a held-out training scene chose it, every parameter fine-tuned "
-                  "on them (the choice's seconds apart), beside retraining on the split (CD x 1e3).\n",
-                  markdown_table(["target", "k", "fitted", "adapted", "adaptation s", "choosing s", "retrained",
-                                  "retraining s", "run"], rows)]
+                  "Each method trained once without the target, then the target's code fitted to its k + 1 "
+                  "training scenes with the networks frozen and, for SSD where a held-out training scene chose "
+                  "it, the parameters fine-tuned on them (the choice's seconds apart), beside retraining on the "
+                  "split (CD x 1e3).\n",
+                  markdown_table(["method", "target", "k", "fitted", "adapted", "adaptation s", "choosing s",
+                                  "retrained", "retraining s", "run"], rows)]
     return lines
 
 

@@ -1,4 +1,4 @@
-"""Hand-built datasets for tests: spheres whose radius and centre shift with the force.
+"""Hand-built datasets for tests: spheres whose radius and centre shift with the force, and planes.
 
 Every field is exact: a sphere of centre c and radius r has sdf(x) = |x-c| - r
 and closest point c + r (x-c)/|x-c|, so tests have an analytic reference.
@@ -68,3 +68,22 @@ def make_dataset(num_objects: int = 3, num_deformations: int = 6, seed: int = 0)
         for j, force in enumerate(make_forces(num_deformations, rng)):
             scenes.append(make_sphere_scene(obj, obj * num_deformations + j, force, rng))
     return Dataset(tuple(scenes), tuple(f"sphere{i}" for i in range(num_objects)))
+
+
+def plane_points(height: float, count: int = 300) -> np.ndarray:
+    """(count, 3) float32 points of the plane z = height, x and y uniform in [-0.4, 0.4]."""
+    xy = np.random.default_rng(1).uniform(-0.4, 0.4, (count, 2))
+    return np.column_stack([xy, np.full(count, height)]).astype(np.float32)
+
+
+def plane_scene(object_id: int, deform_id: int | None, height: float) -> Scene:
+    """The plane z = height as a scene: points above and below it, their closest points, its surface."""
+    rng = np.random.default_rng(object_id * 10 + (deform_id or 0))
+    xy = rng.uniform(-0.4, 0.4, (400, 2))
+    z = np.concatenate([np.full(100, height), height + rng.uniform(-0.3, 0.3, 300)])
+    points = np.column_stack([xy, z])
+    nominal = deform_id is None
+    return Scene(object_id=object_id, deform_id=deform_id, points=points, sdf=z - height,
+                 normals=np.tile([0.0, 0.0, 1.0], (400, 1)), closest=np.column_stack([xy, np.full(400, height)]),
+                 surface=plane_points(height, 500), contact=np.zeros((0, 3)) if nominal else points[:5],
+                 force=np.zeros(3) if nominal else np.array([1.0, 0.0, 0.0]), scale=1.0)

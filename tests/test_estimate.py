@@ -13,8 +13,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -24,12 +26,13 @@ import trimesh
 
 from experiments import adaptation, common, object_gen, report, state_estimation
 from ssd_jax import methods
-from ssd_jax.data import DataError, Dataset, Scene, partial, save
+from ssd_jax.data import DataError, Dataset, partial, save
 from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as ssd_configs
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
-from tests.helpers import make_forces, make_sphere_scene
+from tests.helpers import make_forces, make_sphere_scene, plane_points, plane_scene
+from tests.virdo.test_reconstruct import octahedron_model
 
 ssd_estimate = importlib.import_module("ssd_jax.ssd.estimate")
 virdo_estimate = importlib.import_module("ssd_jax.virdo.estimate")
@@ -66,11 +69,6 @@ def plane_ssd(height_from: str = "contact code") -> TrainedModel:
                         extras={"trivial_contacts": {0: patch}, "trained_objects": frozenset({0})})
 
 
-def plane_points(height: float, count: int = 300) -> np.ndarray:
-    xy = np.random.default_rng(1).uniform(-0.4, 0.4, (count, 2))
-    return np.column_stack([xy, np.full(count, height)]).astype(np.float32)
-
-
 def test_plane_field_is_the_closest_point_map_of_its_code():
     model = plane_ssd()
     points = np.random.default_rng(2).uniform(-1, 1, (50, 3)).astype(np.float32)
@@ -95,19 +93,6 @@ def test_ssd_candidate_search_keeps_the_best_fitting_patch():
     many = ssd_estimate.estimate(model, 0, np.zeros(3), observed, ssd_estimate.EstimateConfig(candidates=32))
     residual = lambda mesh: np.mean((mesh.vertices[:, 2] - 0.05) ** 2)  # noqa: E731
     assert residual(many) <= residual(one)  # the nominal patch is one of the 32 candidates
-
-
-def plane_scene(object_id: int, deform_id: int | None, height: float) -> Scene:
-    """The plane z = height as a scene: points above and below it, their closest points, its surface."""
-    rng = np.random.default_rng(object_id * 10 + (deform_id or 0))
-    xy = rng.uniform(-0.4, 0.4, (400, 2))
-    z = np.concatenate([np.full(100, height), height + rng.uniform(-0.3, 0.3, 300)])
-    points = np.column_stack([xy, z])
-    nominal = deform_id is None
-    return Scene(object_id=object_id, deform_id=deform_id, points=points, sdf=z - height,
-                 normals=np.tile([0.0, 0.0, 1.0], (400, 1)), closest=np.column_stack([xy, np.full(400, height)]),
-                 surface=plane_points(height, 500), contact=np.zeros((0, 3)) if nominal else points[:5],
-                 force=np.zeros(3) if nominal else np.array([1.0, 0.0, 0.0]), scale=1.0)
 
 
 def test_adapt_fits_the_code_of_a_new_object_with_the_networks_frozen():
@@ -258,25 +243,30 @@ def test_state_estimation_experiment_scores_every_level(tmp_path, monkeypatch):
         state_estimation.main(argv + ["--method", "ssd", "--noise", "0.01"])
 
 
-class PlaneSSD:
-    """SSD whose fit returns the hand-set planar model (object 0 trained); the rest is SSD's own."""
+class HandSetMethod:
+    """A method whose fit returns a hand-set planar model (object 0 trained); the rest is its own."""
 
-    def __init__(self, ssd):
-        self.ssd = ssd
+    def __init__(self, module, trained):
+        self.module, self.trained = module, trained
 
     def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True, **options):
         assert {s.object_id for s in train} == {0}  # the base run never sees the target
-        return plane_ssd(height_from="object code")
+        return self.trained()
 
     def reconstruct(self, model, scenes):
-        return self.ssd.reconstruct(model, scenes)
+        return self.module.reconstruct(model, scenes)
+
+
+def planes_data(path):
+    """Objects 0 and 1 as the planes z = 0.1 and z = 0.25, each nominal and with 4 deformations."""
+    scenes = [plane_scene(obj, None, height) for obj, height in ((0, 0.1), (1, 0.25))]
+    scenes += [plane_scene(obj, obj * 10 + j, height) for obj, height in ((0, 0.1), (1, 0.25)) for j in range(4)]
+    return scenes, save(Dataset(tuple(scenes)), path)
 
 
 def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypatch):
-    scenes = [plane_scene(obj, None, height) for obj, height in ((0, 0.1), (1, 0.25))]
-    scenes += [plane_scene(obj, obj * 10 + j, height) for obj, height in ((0, 0.1), (1, 0.25)) for j in range(4)]
-    data = save(Dataset(tuple(scenes)), tmp_path / "planes.npz")
-    plane = PlaneSSD(methods.get("ssd"))
+    scenes, data = planes_data(tmp_path / "planes.npz")
+    plane = HandSetMethod(methods.get("ssd"), lambda: plane_ssd(height_from="object code"))
     monkeypatch.setattr(adaptation.methods, "get", lambda name: plane)
     out = tmp_path / "k2"
     (document,) = object_gen.main(["--k", "2", "--target", "1", "--adapt", "--preset", "smoke", "--data", str(data),
@@ -297,11 +287,40 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     assert document["adaptation"]["adapt_config"] == best["config"]
     assert document["adaptation"]["retraining"] is None  # no retrained run of the split in --out
     assert "not run" in (tmp_path / "k2_adapt" / common.TABLE_FILE).read_text()
-    row = next(line for line in report.build_report(tmp_path).splitlines() if line.startswith("| 1 | 2 |"))
+    row = next(line for line in report.build_report(tmp_path).splitlines() if line.startswith("| SSD | 1 | 2 |"))
     cells = [cell.strip() for cell in row.split("|")]
     chosen = document["adaptation"]["adapt_config"]
     parts = {("alpha", "force", "hyper", "od"): "",
              ("alpha", "hyper", "od"): " (every parameter but the force encoder)"}
     fitted = (f"code, then {chosen['finetune_steps']} fine-tuning steps at {chosen['finetune_lr']:g}"
               f"{parts[tuple(chosen['finetune_parts'])]}" if chosen["finetune_steps"] else "code only")
-    assert cells[3] == fitted and cells[4].startswith(f"{entry['cd_mean']:.4g}") and "not run" in row
+    assert cells[4] == fitted and cells[5].startswith(f"{entry['cd_mean']:.4g}") and "not run" in row
+
+
+def octahedron_virdo():
+    """The hand-set VIRDO of tests/virdo/test_reconstruct.py (an octahedron, whatever the code; shifted
+    under any force) with object 0 trained: every scene it reconstructs is a closed mesh."""
+    return dataclasses.replace(octahedron_model(), extras={"trained_objects": frozenset({0})})
+
+
+def test_object_gen_adapt_fits_virdos_code_beside_ssds(tmp_path, monkeypatch):
+    _, data = planes_data(tmp_path / "planes.npz")
+    octahedron = HandSetMethod(methods.get("virdo"), octahedron_virdo)
+    monkeypatch.setattr(adaptation.methods, "get", lambda name: octahedron)
+    (document,) = object_gen.main(["--k", "2", "--target", "1", "--adapt", "--method", "virdo", "--preset", "smoke",
+                                   "--data", str(data), "--out", str(tmp_path / "k2"), "--quiet"])
+    assert document == json.loads((tmp_path / "k2_adapt_virdo" / common.METRICS_FILE).read_text())
+    assert list(document["methods"]) == ["virdo"] and not (tmp_path / "k2_adapt").exists()
+    entry = document["methods"]["virdo"]
+    assert entry["num_scenes"] == document["num_test_scenes"] == 2 and entry["num_failures"] == 0
+    facts = document["adaptation"]
+    assert facts["adapt_config"] == {"code_steps": 300, "code_lr": 0.01, "seed": 0}  # the code alone
+    assert facts["validation"]["candidates"] == [] and facts["retraining"] is None
+    assert entry["run_dir"] == str(Path("..") / "adapt_base_target1" / "runs" / "virdo")
+    row = next(line for line in report.build_report(tmp_path).splitlines() if line.startswith("| VIRDO | 1 | 2 |"))
+    assert "| code only |" in row and "k2_adapt_virdo" in row
+
+
+def test_object_gen_adapt_refuses_the_lookup():
+    with pytest.raises(SystemExit):
+        object_gen.main(["--k", "2", "--adapt", "--method", "nearest", "--preset", "smoke"])
