@@ -4,13 +4,14 @@
     model = load(out_dir)                                 # a finished run, without its data
     meshes = reconstruct(model, test.scenes)              # marching cubes, one per scene
     mesh = render(model, object_id, contact, force)       # contact None: the nominal shape
+    model = adapt(model, nominal_scene, deformed_scenes)  # a new object's code, every network frozen
 
 Modules: ``config`` (VirdoConfig: a config per stage and for rendering, the
 presets paper / cpu / smoke), ``model`` (hyper-networks, force encoder,
 parameter counts), ``data`` (padded scenes, per-step batches), ``loss``
 (VIRDO's loss terms), ``train`` (the two stages and the run on disk),
 ``reconstruct`` (marching cubes over [-1, 1]^3, meshes of scenes), ``estimate`` (VIRDO's inference:
-the shape from a partial point cloud).
+the shape from a partial point cloud), ``adapt`` (a new object's code from its scenes).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from ssd_jax.data import Dataset
 from ssd_jax.methods import TrainedModel
 from ssd_jax.virdo import config as configs
+from ssd_jax.virdo.adapt import adapt
 from ssd_jax.virdo import train as _train
 from ssd_jax.virdo.config import VirdoConfig
 from ssd_jax.virdo.estimate import estimate
@@ -55,4 +57,4 @@ def load(run_dir: str | Path) -> TrainedModel:
     return _train.load(run_dir)
 
 
-__all__ = ["PRESETS", "VirdoConfig", "configs", "estimate", "fit", "load", "reconstruct", "render"]
+__all__ = ["PRESETS", "VirdoConfig", "adapt", "configs", "estimate", "fit", "load", "reconstruct", "render"]
