@@ -39,7 +39,8 @@ from ssd_jax.data.splits import Split
 from ssd_jax.io import markdown_table, write_json, write_text
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
-from ssd_jax.virdo import adapt as virdo_adapt
+from ssd_jax.virdo.adapt import AdaptConfig as VirdoAdaptConfig
+from ssd_jax.virdo.adapt import adapt as virdo_adapt
 
 
 NO_FORCE_ENCODER = ("alpha", "hyper", "od")  # fine-tuned parts with the force encoder frozen
@@ -189,8 +190,8 @@ def adapt_run(method: str, base, nominal, deformed, eval_points: int) -> tuple[o
         chosen, validation = choose_adaptation(base, nominal, deformed, eval_points)
         adapt_fn = adapt
     else:
-        chosen, validation = virdo_adapt.AdaptConfig(), {"held_out": None, "candidates": []}
-        adapt_fn = virdo_adapt.adapt
+        chosen, validation = VirdoAdaptConfig(), {"held_out": None, "candidates": []}
+        adapt_fn = virdo_adapt
     choose_seconds = time.perf_counter() - started
     started = time.perf_counter()
     adapted = adapt_fn(base, nominal, deformed, chosen)
