@@ -21,9 +21,14 @@ k = 0 there is nothing to hold out and the code alone is fitted. Retraining is t
 ``results/object_gen/<stem>``, read when it is there and of the same run):
 its CD and training time stand beside the adaptation's CD and seconds.
 
-Writes ``<retrained folder>_adapt/`` beside it (metrics.json in the harness's schema,
-the adapted SSD as method ``ssd``, plus ``adaptation``: its seconds, the base
-run's training seconds and the retraining entry; and table.md).
+VIRDO (``--method virdo``) follows the same path with its own base run
+(``adapt_base[_target<T>]/runs/virdo``) and ``ssd_jax.virdo.adapt``: the code
+alone, every network frozen, nothing to choose.
+
+Writes ``<retrained folder>_adapt/`` (SSD) or ``<retrained folder>_adapt_virdo/``
+beside it (metrics.json in the harness's schema, the adapted model under its
+method's name, plus ``adaptation``: its seconds, the base run's training
+seconds, the chosen config, the validation and the retraining entry; and table.md).
 """
 
 from __future__ import annotations
