@@ -268,6 +268,11 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     scenes, data = planes_data(tmp_path / "planes.npz")
     plane = HandSetMethod(methods.get("ssd"), lambda: plane_ssd(height_from="object code"))
     monkeypatch.setattr(adaptation.methods, "get", lambda name: plane)
+    # fewer and shorter candidates than the experiment's, of each kind: the code alone, every
+    # parameter, the force encoder frozen
+    monkeypatch.setattr(adaptation, "CANDIDATES", (
+        AdaptConfig(), AdaptConfig(finetune_steps=20, finetune_lr=1e-5),
+        AdaptConfig(finetune_steps=20, finetune_lr=1e-4, finetune_parts=adaptation.NO_FORCE_ENCODER)))
     out = tmp_path / "k2"
     (document,) = object_gen.main(["--k", "2", "--target", "1", "--adapt", "--preset", "smoke", "--data", str(data),
                                    "--out", str(out), "--quiet"])
