@@ -46,6 +46,9 @@ API (stable; every method builds on it):
     with run_dir_lock(run_dir): ...             the lock run_training holds (re-entrant)
     codes = with_new_code_row(codes, id, trained) a new object's code row (the trained rows' mean),
                                                 to fit with the networks frozen (each method's adapt)
+    fitted, losses = adam_scan(loss_fn, start, key, steps, learning_rate)
+                                                ``steps`` Adam steps on ``loss_fn(params, key)`` in one
+                                                ``lax.scan`` (jit the caller), a fresh key a step
 
 Data parallelism (one process, or several joined by ``ssd_jax.distributed``):
 
@@ -196,6 +199,23 @@ def with_new_code_row(codes: jax.Array, object_id: int, trained_objects) -> jax.
     grown = jnp.zeros((rows, codes.shape[1]), codes.dtype).at[: codes.shape[0]].set(codes)
     start = jnp.mean(codes[jnp.asarray(sorted(trained_objects), jnp.int32)], axis=0)
     return grown.at[object_id].set(start)
+
+
+def adam_scan(loss_fn: Callable[[Any, jax.Array], jax.Array], start: Any, key: jax.Array, steps: int,
+              learning_rate: float) -> tuple[Any, jax.Array]:
+    """(fitted pytree, (steps,) losses): ``steps`` Adam steps from ``start`` on the scalar
+    ``loss_fn(params, step_key)``, step k with the k-th of ``split(key, steps)``, as one
+    ``lax.scan``; traced inside the caller's jit."""
+    optimizer = optax.adam(learning_rate)
+
+    def step(carry, step_key):
+        params, state = carry
+        value, grads = jax.value_and_grad(loss_fn)(params, step_key)
+        updates, state = optimizer.update(grads, state)
+        return (optax.apply_updates(params, updates), state), value
+
+    (fitted, _), losses = jax.lax.scan(step, (start, optimizer.init(start)), jax.random.split(key, steps))
+    return fitted, losses
 
 
 def create_state(params: Any, optimizer: optax.GradientTransformation, seed: int) -> TrainState:

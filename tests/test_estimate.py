@@ -31,7 +31,9 @@ from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as ssd_configs
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
+from ssd_jax.virdo.adapt import adapt as virdo_adapt
 from tests.helpers import make_forces, make_sphere_scene, plane_points, plane_scene
+from tests.virdo.test_adapt import plane_virdo
 from tests.virdo.test_reconstruct import octahedron_model
 
 ssd_estimate = importlib.import_module("ssd_jax.ssd.estimate")
@@ -123,14 +125,16 @@ def test_adapt_config_refuses_unknown_or_repeated_parts(parts):
         AdaptConfig(finetune_parts=parts)
 
 
+@pytest.mark.parametrize("adapt_fn, trained", [(adapt, plane_ssd), (virdo_adapt, plane_virdo)],
+                         ids=["ssd", "virdo"])
 @pytest.mark.parametrize("scenes, message", [
     ((plane_scene(0, None, 0.1),), "already has a trained code"),
     ((plane_scene(1, 3, 0.1),), "nominal scene first"),
     ((plane_scene(1, None, 0.1), plane_scene(2, 3, 0.1)), "must be object 1's"),
 ])
-def test_adapt_refuses_scenes_that_are_not_a_new_object(scenes, message):
+def test_adapt_refuses_scenes_that_are_not_a_new_object(adapt_fn, trained, scenes, message):
     with pytest.raises(DataError, match=message):
-        adapt(plane_ssd(), scenes[0], scenes[1:])
+        adapt_fn(trained(), scenes[0], scenes[1:])
 
 
 def sphere_dataset() -> Dataset:

@@ -23,7 +23,6 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from ssd_jax import training
 from ssd_jax.data import Dataset, Scene
@@ -76,8 +75,6 @@ def _fit(params: dict, batch: dict, key: jax.Array, object_id: jax.Array, config
          learning_rate: float, parts: tuple[str, ...] | None) -> tuple[dict, jax.Array]:
     """``steps`` Adam steps on the batch's SSD loss: on alpha[object_id] alone (``parts`` None), or on
     the named parts of the parameters (``model.PARTS``), the others frozen."""
-    optimizer = optax.adam(learning_rate)
-
     def full(trainable):
         if parts is None:
             return {**params, "alpha": params["alpha"].at[object_id].set(trainable)}
@@ -87,14 +84,7 @@ def _fit(params: dict, batch: dict, key: jax.Array, object_id: jax.Array, config
         return batch_loss(config, full(trainable), batch, step_key)[0]
 
     start = params["alpha"][object_id] if parts is None else {part: params[part] for part in parts}
-
-    def step(carry, step_key):
-        trainable, state = carry
-        value, grads = jax.value_and_grad(loss)(trainable, step_key)
-        updates, state = optimizer.update(grads, state)
-        return (optax.apply_updates(trainable, updates), state), value
-
-    (trained, _), losses = jax.lax.scan(step, (start, optimizer.init(start)), jax.random.split(key, steps))
+    trained, losses = training.adam_scan(loss, start, key, steps, learning_rate)
     return full(trained), losses
 
 

@@ -24,7 +24,6 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from ssd_jax import training
 from ssd_jax.data import Dataset, Scene
@@ -76,18 +75,9 @@ def adaptation_loss(row: jax.Array, params: dict, object_id: jax.Array, nominal:
 def _fit_code(params: dict, object_id: jax.Array, nominal: PackedScenes, deformed: PackedScenes | None,
               key: jax.Array, config: VirdoConfig, steps: int, learning_rate: float) -> tuple[jax.Array, jax.Array]:
     """(fitted code row, (steps,) losses): ``steps`` Adam steps on ``adaptation_loss``."""
-    optimizer = optax.adam(learning_rate)
-
-    def step(carry, step_key):
-        row, state = carry
-        value, grad = jax.value_and_grad(adaptation_loss)(row, params, object_id, nominal, deformed, config,
-                                                          step_key)
-        updates, state = optimizer.update(grad, state)
-        return (optax.apply_updates(row, updates), state), value
-
-    start = params["object_codes"][object_id]
-    (row, _), losses = jax.lax.scan(step, (start, optimizer.init(start)), jax.random.split(key, steps))
-    return row, losses
+    loss = lambda row, step_key: adaptation_loss(row, params, object_id, nominal, deformed, config,  # noqa: E731
+                                                 step_key)
+    return training.adam_scan(loss, params["object_codes"][object_id], key, steps, learning_rate)
 
 
 def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[Scene] = (),

@@ -4,7 +4,8 @@ The reference is a hand-set VIRDO (``tests/virdo/handmade.py``) whose object
 SDF is the plane z = relu(code[0]) and whose deformation is zero: the first
 layer's bias head reads the offset from the object code. A new object whose
 scenes show the plane z = 0.25 must end with code[0] = 0.25, while every
-network and the trained object's code stay as they were.
+network and the trained object's code stay as they were. (Scenes that are not
+a new object are refused as SSD's are: tests/test_estimate.py.)
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ssd_jax.data import DataError
 from ssd_jax.methods import TrainedModel
 from ssd_jax.virdo import model as virdo_model
 from ssd_jax.virdo.adapt import AdaptConfig, adapt
@@ -62,16 +62,6 @@ def test_adapt_fits_the_new_objects_code_and_nothing_else(deformations):
                                     {k: adapted.params[k] for k in ("object_net", "deform_net", "force_net")})
     assert all(jax.tree_util.tree_leaves(frozen))
     assert adapted.extras["trained_objects"] == {0, 1} and adapted.epochs == 0
-
-
-@pytest.mark.parametrize("scenes, message", [
-    ((plane_scene(0, None, 0.1),), "already has a trained code"),
-    ((plane_scene(1, 3, 0.1),), "nominal scene first"),
-    ((plane_scene(1, None, 0.1), plane_scene(2, 3, 0.1)), "must be object 1's"),
-])
-def test_adapt_refuses_scenes_that_are_not_a_new_object(scenes, message):
-    with pytest.raises(DataError, match=message):
-        adapt(plane_virdo(), scenes[0], scenes[1:])
 
 
 def test_adapt_refuses_another_methods_model_and_bad_settings():
