@@ -35,6 +35,7 @@ class SSDConfig:
     hyper_widths: tuple[int, ...] = (128, 128)  # hidden layers of the hyper-network Psi
     od_width: int = 128  # hidden width of the main network OD
     od_depth: int = 3  # hidden layers of OD, each modulated (FiLM) by theta = Psi(alpha, z)
+    od_frequency_bands: int = 0  # OD's input: x, then sin/cos(2^k pi x) for k < bands (0: x alone)
     od_output_init_scale: float = 1e-3  # OD's last layer starts this small: displacement ~ 0
     film_init_scale: float = 0.1  # Psi's last layer starts this small: FiLM ~ identity
     max_contact_points: int = 128  # contact sets larger than this are subsampled (fixed rule)
@@ -94,6 +95,8 @@ class SSDConfig:
             raise ValueError(f"SSDConfig.nominal_repeats must be a positive integer, got {self.nominal_repeats!r}")
         if self.epochs < 0 or self.trivial_contact_points < 0:
             raise ValueError("SSDConfig: epochs and trivial_contact_points must be >= 0")
+        if not isinstance(self.od_frequency_bands, int) or self.od_frequency_bands < 0:
+            raise ValueError(f"SSDConfig.od_frequency_bands must be an integer >= 0, got {self.od_frequency_bands!r}")
         if not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
             raise ValueError(f"SSDConfig.seed must be an integer in [0, 2^32), got {self.seed!r}")
 

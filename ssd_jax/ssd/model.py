@@ -20,7 +20,9 @@ so that OD starts unmodulated.
 
 Main network OD(x; theta): 3 -> 128 (x3 hidden, FiLM + ReLU) -> 3, its last
 layer initialised near zero so that the displacement is ~0 at init.
-x + OD(x) is the closest surface point of x.
+x + OD(x) is the closest surface point of x. With ``od_frequency_bands`` L > 0
+OD reads the positional encoding [x, sin(2^k pi x), cos(2^k pi x)], k < L
+(3 + 6 L values), instead of x alone.
 """
 
 from __future__ import annotations
@@ -52,13 +54,27 @@ def init(key: jax.Array, config: SSDConfig, num_objects: int) -> Params:
         jax.random.fold_in(keys[5], 1), hyper_widths[-1], theta_size(config), config.film_init_scale
     ))
     od_keys = jax.random.split(keys[6], config.od_depth + 1)
-    od_widths = [3] + [config.od_width] * config.od_depth
+    od_widths = [encoding_size(config.od_frequency_bands)] + [config.od_width] * config.od_depth
     od_hidden = [layers.he_normal(k, a, b) for k, a, b in zip(od_keys, od_widths[:-1], od_widths[1:])]
     od_output = layers.torch_linear(od_keys[-1], config.od_width, 3, config.od_output_init_scale)
     alpha = config.object_code_init_std * jax.random.normal(
         keys[7], (num_objects, config.object_code_size), jnp.float32
     )
     return {"alpha": alpha, "force": force, "hyper": hyper, "od": {"hidden": od_hidden, "output": od_output}}
+
+
+def encoding_size(bands: int) -> int:
+    """Values per point of ``positional_encoding`` with ``bands`` frequency bands."""
+    return 3 + 6 * bands
+
+
+def positional_encoding(points: jax.Array, bands: int) -> jax.Array:
+    """(..., 3 + 6 bands): the points, then sin and cos of 2^k pi x for k < bands (all 3 axes)."""
+    if bands == 0:
+        return points
+    angles = jnp.pi * points[..., None, :] * (2.0 ** jnp.arange(bands, dtype=points.dtype))[:, None]
+    angles = angles.reshape(*points.shape[:-1], 3 * bands)
+    return jnp.concatenate([points, jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
 def count_params(params: Params) -> dict[str, int]:
@@ -103,7 +119,8 @@ def apply_od(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
     if points.ndim == 2:
         return apply_od(params, theta[None], points[None])[0]
     b, n, _ = points.shape
-    h = points.reshape(b * n, 3)
+    first = params["od"]["hidden"][0]["kernel"].shape[0]
+    h = positional_encoding(points.reshape(b * n, 3), (first - 3) // 6)
     for depth, layer in enumerate(params["od"]["hidden"]):
         gamma, beta = theta[:, 2 * depth, None, :], theta[:, 2 * depth + 1, None, :]  # (B, 1, w)
         pre = layers.dense(layer, h).reshape(b, n, -1)

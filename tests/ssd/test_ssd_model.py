@@ -44,6 +44,10 @@ def numpy_displace(params, object_id, z, points):
     width = p["od"]["output"]["kernel"].shape[0]
     theta = theta.reshape(-1, 2, width)  # (depth, gamma/beta, width)
     x = points.astype(np.float64)
+    bands = (p["od"]["hidden"][0]["kernel"].shape[0] - 3) // 6
+    if bands:  # x, then sin(2^k pi x_i) and cos(2^k pi x_i), k-major, axis-minor
+        angles = np.concatenate([np.pi * 2.0**k * x for k in range(bands)], axis=1)
+        x = np.concatenate([x, np.sin(angles), np.cos(angles)], axis=1)
     for depth, layer in enumerate(p["od"]["hidden"]):
         x = relu((x @ layer["kernel"] + layer["bias"]) * (1 + theta[depth, 0]) + theta[depth, 1])
     return x @ p["od"]["output"]["kernel"] + p["od"]["output"]["bias"]
@@ -76,6 +80,26 @@ def test_force_code_and_displace_match_numpy_reference(smoke_params):
     points = rng.uniform(-1, 1, (50, 3)).astype(np.float32)
     d = model.displace(smoke_params, 2, z, points)
     np.testing.assert_allclose(d, numpy_displace(smoke_params, 2, np.asarray(z), points), rtol=1e-4, atol=1e-5)
+
+
+def test_frequency_bands_widen_ods_input_and_match_numpy_reference():
+    config = ssd_config.preset("smoke", od_frequency_bands=2)
+    params = model.init(jax.random.PRNGKey(5), config, num_objects=2)
+    assert params["od"]["hidden"][0]["kernel"].shape == (3 + 6 * 2, config.od_width)
+    params["od"]["output"]["kernel"] = params["od"]["output"]["kernel"] * 1e3
+    encoded = model.positional_encoding(jnp.array([[0.5, 0.25, -1.0]]), 2)[0]
+    expected = [0.5, 0.25, -1.0, 1.0, np.sqrt(0.5), 0.0, 0.0, 1.0, 0.0,
+                0.0, np.sqrt(0.5), -1.0, -1.0, 0.0, 1.0]  # sin pi x, sin 2 pi x, cos pi x, cos 2 pi x
+    np.testing.assert_allclose(encoded, expected, atol=1e-6)
+    rng = np.random.default_rng(6)
+    points = rng.uniform(-1, 1, (40, 3)).astype(np.float32)
+    z = rng.normal(size=config.force_code_size).astype(np.float32)
+    d = model.displace(params, 1, z, points)
+    np.testing.assert_allclose(d, numpy_displace(params, 1, z, points), rtol=1e-4, atol=1e-5)
+    assert float(jnp.max(jnp.abs(d))) > 1e-3
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="od_frequency_bands"):
+            ssd_config.preset("smoke", od_frequency_bands=bad)
 
 
 def test_padded_contacts_give_the_unpadded_code(smoke_params):
