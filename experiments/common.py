@@ -323,11 +323,12 @@ def device_options(settings: Settings) -> dict:
     return {} if settings.devices is None else {"devices": settings.devices}
 
 
-def fit_method(module, split, settings: Settings, run_dir: Path) -> tuple[TrainedModel, float]:
+def fit_method(module, split, settings: Settings, run_dir: Path, preset=None) -> tuple[TrainedModel, float]:
     """(trained model, wall seconds): ``fit`` on the split's train scenes into ``run_dir`` (on
-    ``settings.devices`` devices where given, else the method's default: all)."""
+    ``settings.devices`` devices where given, else the method's default: all), with the preset of
+    ``settings`` or ``preset`` (a name or the method's own config object) where given."""
     started = time.perf_counter()
-    model = module.fit(split.train, run_dir, preset=settings.preset.name, seed=settings.seed,
+    model = module.fit(split.train, run_dir, preset=preset or settings.preset.name, seed=settings.seed,
                        fresh=settings.fresh, progress=settings.progress, **device_options(settings))
     return model, time.perf_counter() - started
 

@@ -4,7 +4,8 @@
         [--method ssd|virdo|nearest|all] [--preset cpu] [--data PATH] [--out DIR] [--seed 0]
 
 Each method is trained on the split's training scenes (or its run in
-``DIR/runs/<method>`` reused, as every experiment does). For every test
+``DIR/runs/<method>`` reused, as every experiment does); SSD with the template
+of ``SSD_TRAINING_OVERRIDES`` (recorded in its entry). For every test
 scene and visibility level (``ssd_jax.data.partial``: full, camera,
 occluded) the scene's surface is observed from its camera (seeded by
 ``--seed``, with ``--noise`` Gaussian noise), and the method's ``estimate``
@@ -46,10 +47,23 @@ from ssd_jax import methods, scoring, sim, training  # noqa: E402
 from ssd_jax.data import Scene, partial  # noqa: E402
 from ssd_jax.io import markdown_table, write_json, write_text  # noqa: E402
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints  # noqa: E402
+from ssd_jax.ssd import config as ssd_configs  # noqa: E402
 
 EXPERIMENT = "state_estimation"
 SPLITS = paper_numbers.TABLE_II_SPLITS
 FIGURE_POINTS = 4000  # points of each cloud drawn in a figure
+# SSD trains here with the cylinder template of radius 0.5, not the ``cpu`` preset's 0.25: on 18 deformed
+# *training* scenes of *random* the narrower template's field let the search pick wrong contacts
+# (docs/results/state_estimation.md, section 7). The other settings are the preset's.
+SSD_TRAINING_OVERRIDES = {"template_radius": 0.5}
+
+
+def training_preset(name: str, settings: common.Settings):
+    """What ``name`` trains with here: its preset's name, or for SSD its preset with
+    ``SSD_TRAINING_OVERRIDES`` (an SSDConfig)."""
+    if name != "ssd":
+        return settings.preset.name
+    return ssd_configs.preset(settings.preset.name, seed=settings.seed, **SSD_TRAINING_OVERRIDES)
 
 
 def observations(scenes: Sequence[Scene], level: str, seed: int, noise: float) -> list[np.ndarray]:
@@ -83,7 +97,7 @@ def run_method(name: str, split, levels: Sequence[str], observed: dict, settings
     """(metrics entry, {level: estimates}) of one method over every level."""
     module = methods.get(name)
     run_dir = out_dir / "runs" / name
-    model, _ = common.fit_method(module, split, settings, run_dir)
+    model, _ = common.fit_method(module, split, settings, run_dir, preset=training_preset(name, settings))
     scenes = list(split.test.scenes)
     per_scene, failures, by_level, estimates = [], [], {}, {}
     for level in levels:
@@ -107,6 +121,7 @@ def run_method(name: str, split, levels: Sequence[str], observed: dict, settings
         "train_seconds": float(model.train_seconds),
         "epochs": int(model.epochs),
         "preset": settings.preset.name,
+        **({"training_overrides": SSD_TRAINING_OVERRIDES} if name == "ssd" else {}),
         "run_dir": str(run_dir.relative_to(out_dir)),
     }
     return entry, estimates

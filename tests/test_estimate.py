@@ -198,9 +198,10 @@ class OracleEstimator:
     """A stand-in method: its estimate is the known sphere of (object, force), grown by OFFSET."""
 
     def __init__(self, name: str):
-        self.name = name
+        self.name, self.presets = name, []
 
     def fit(self, train, out_dir, preset="cpu", seed=0, fresh=False, progress=True, **options):
+        self.presets.append(preset)
         return self.load(out_dir)
 
     def load(self, run_dir):
@@ -222,11 +223,17 @@ def test_state_estimation_experiment_scores_every_level(tmp_path, monkeypatch):
     data = save(Dataset(tuple(scenes)), tmp_path / "spheres.npz")
     oracles = {name: OracleEstimator(name) for name in ("ssd", "nearest")}
     monkeypatch.setattr(state_estimation.methods, "get", lambda name: oracles[name])
+    monkeypatch.setattr(state_estimation, "SSD_TRAINING_OVERRIDES", {"template_radius": 0.3})
     out = tmp_path / "out"
     argv = ["--preset", "smoke", "--data", str(data), "--out", str(out), "--quiet"]
     document = state_estimation.main(argv + ["--method", "ssd"])
     document = state_estimation.main(argv + ["--method", "nearest"])  # keeps SSD's entry of the same run
     assert set(document["methods"]) == {"ssd", "nearest"}
+    # SSD trains with the smoke preset but the experiment's template; the other methods with their preset
+    assert oracles["ssd"].presets == [dataclasses.replace(ssd_configs.preset("smoke"), template_radius=0.3)]
+    assert oracles["nearest"].presets == ["smoke"]
+    assert document["methods"]["ssd"]["training_overrides"] == {"template_radius": 0.3}
+    assert "training_overrides" not in document["methods"]["nearest"]
     assert document == json.loads((out / common.METRICS_FILE).read_text())
     for entry in document["methods"].values():
         assert set(entry["visibility"]) == set(partial.VISIBILITY_LEVELS)
