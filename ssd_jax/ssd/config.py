@@ -9,7 +9,8 @@ Presets (``preset(name, **overrides)``):
          settings chosen on validation scenes (docs/results/ablation.md): peak
          learning rates 3e-3 (codes) and 1e-3 (networks) with a 5 % linear
          warm-up and a cosine decay to 0, each nominal scene visited 4 times an
-         epoch, 512 template and 512 surface points in L_CD
+         epoch, 512 template and 512 surface points in L_CD, a cylinder template of
+         radius 0.25 (its exact closest points bound the rendered shape lower)
   smoke  a tiny model for tests: seconds on tiny data
 """
 
@@ -117,6 +118,7 @@ PRESETS = {
         "nominal_repeats": 4,
         "template_points": 512,
         "surface_points": 512,
+        "template_radius": 0.25,
     },
     "smoke": {
         "stn_point_widths": (8, 16, 32),
