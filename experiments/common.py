@@ -328,8 +328,9 @@ def fit_method(module, split, settings: Settings, run_dir: Path, preset=None) ->
     ``settings.devices`` devices where given, else the method's default: all), with the preset of
     ``settings`` or ``preset`` (a name or the method's own config object) where given."""
     started = time.perf_counter()
-    model = module.fit(split.train, run_dir, preset=preset or settings.preset.name, seed=settings.seed,
-                       fresh=settings.fresh, progress=settings.progress, **device_options(settings))
+    model = module.fit(split.train, run_dir, preset=settings.preset.name if preset is None else preset,
+                       seed=settings.seed, fresh=settings.fresh, progress=settings.progress,
+                       **device_options(settings))
     return model, time.perf_counter() - started
 
 
