@@ -632,9 +632,16 @@ def _set_aside_unreadable(run_dir: Path, steps: tuple[int, ...]) -> None:
         print(f"{run_dir}: unreadable checkpoint step {step} moved to {target}", flush=True)
 
 
+@jax.jit
+def _all_finite(tree: Any) -> jax.Array:
+    """Whether every leaf of ``tree`` is finite: one compiled reduction per tree layout (not three
+    small computations compiled per leaf)."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(tree)]))
+
+
 def _save(manager: ocp.CheckpointManager, state: TrainState, train_seconds: float, config_json: dict) -> None:
     step = int(state.step)
-    if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree_util.tree_leaves(state.params)):
+    if not bool(_all_finite(state.params)):
         raise NonFiniteLossError(
             f"non-finite parameters at step {step}; training stopped, last good checkpoint: "
             f"step {manager.latest_step()} in {manager.directory}"

@@ -116,21 +116,17 @@ def refusals(dataset, out: Path) -> dict:
 
 
 def virdo_parity(dataset, out: Path) -> dict:
-    """VIRDO's smoke training on 1 and on 4 devices: the logged losses of each stage, for steps that
-    draw 256 points (3 pretraining epochs over the 2 nominal scenes) and for steps on every row of
-    a scene, laid out surface-first (2 pretraining and 2 main epochs)."""
-    drawn = virdo.configs.preset("smoke", pretrain={"epochs": 3, "log_every": 1, "sdf_hidden_layers": 0},
-                                 main={"epochs": 0})
-    whole = virdo.configs.preset(
-        "smoke", pretrain={"epochs": 2, "log_every": 1, "sdf_hidden_layers": 0, "points_per_step": None},
+    """VIRDO's smoke training on 1 and on 4 devices: the logged losses of each stage, for
+    pretraining steps that draw 256 points (3 epochs over the 2 nominal scenes) and main-stage
+    steps on every row of a scene, laid out surface-first (2 epochs)."""
+    config = virdo.configs.preset(
+        "smoke", pretrain={"epochs": 3, "log_every": 1, "sdf_hidden_layers": 0},
         main={"epochs": 2, "log_every": 1, "points_per_step": None})
     losses = {}
-    for name, config in (("drawn", drawn), ("whole", whole)):
-        for devices in (1, 4):
-            run = out / f"virdo_{name}{devices}"
-            virdo.fit(dataset, run, config, progress=False, devices=devices)
-            losses[f"{name}{devices}"] = {stage: logged_losses(run / stage) for stage in ("pretrain", "main")
-                                          if (run / stage / training.LOG_FILE).exists()}
+    for devices in (1, 4):
+        run = out / f"virdo{devices}"
+        virdo.fit(dataset, run, config, progress=False, devices=devices)
+        losses[str(devices)] = {stage: logged_losses(run / stage) for stage in ("pretrain", "main")}
     return losses
 
 

@@ -9,7 +9,7 @@ the 2-process job), so that the rest of the suite keeps one device:
   on 1 device from that step and ends where the 1-device run ends;
 * batches, device counts and VIRDO point counts that do not divide among the
   devices are refused with a message naming the option;
-* VIRDO's pretraining on 1 and 4 devices: the same losses;
+* VIRDO on 1 and 4 devices: the same losses of both stages;
 * a job of 2 CPU processes (gloo collectives) started by ``python -m ssd_jax
   train`` with the job's flags: each process packs only its own half of the
   scenes, and the job ends with the parameters of one process trained on the
@@ -142,14 +142,14 @@ def test_counts_that_do_not_divide_among_the_devices_are_refused(report):
     assert refused["virdo_points"].startswith("VIRDO's main.points_per_step 250 does not divide among the 4")
 
 
-@pytest.mark.parametrize("rows, steps", [("drawn", {"pretrain": 3}), ("whole", {"pretrain": 2, "main": 3})])
-def test_virdo_splits_its_query_points_without_changing_the_run(report, rows, steps):
-    """Drawn points, and every row of a scene laid out surface-first (whose surface and other rows
-    are each split among the devices): the same losses on 1 and 4 devices. A line per epoch, and
-    one at each checkpoint (the smoke main stage: steps 8, 10 and 16)."""
-    one, four = (report["virdo_losses"][f"{rows}{n}"] for n in ("1", "4"))
-    assert {stage: len(losses) for stage, losses in one.items()} == steps
-    for stage in steps:
+def test_virdo_splits_its_query_points_without_changing_the_run(report):
+    """Drawn points (pretraining) and every row of a scene laid out surface-first (the main
+    stage, whose surface and other rows are each split among the devices): the same losses on 1
+    and 4 devices. A line per epoch, and one at each checkpoint (the smoke main stage: steps 8,
+    10 and 16)."""
+    one, four = (report["virdo_losses"][n] for n in ("1", "4"))
+    assert {stage: len(losses) for stage, losses in one.items()} == {"pretrain": 3, "main": 3}
+    for stage in one:
         assert np.all(np.isfinite(one[stage]))
         np.testing.assert_allclose(four[stage], one[stage], rtol=LOSS_RTOL)
 

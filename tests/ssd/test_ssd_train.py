@@ -24,12 +24,11 @@ def test_one_training_step_lowers_the_loss(small_dataset):
     data = ssd_train.scene_arrays(small_dataset, patches, config)
     template = cylinder_template(config.template_vertices).vertices
     batch = {"scenes": data, "template": template, "index": np.arange(config.batch_size, dtype=np.int32)}
-    loss_fn = functools.partial(ssd_train.batch_loss, config)
+    loss_fn = jax.jit(functools.partial(ssd_train.batch_loss, config))
     state = ssd_train.fresh_state(config, small_dataset.num_objects, num_steps=10)
     key = jax.random.fold_in(state.rng, 0)
-    before, _ = loss_fn(state.params, batch, key)
+    (before, _), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(state.params, batch, key)
     optimizer = ssd_train.make_optimizer(config, num_steps=10)
-    grads = jax.grad(lambda p: loss_fn(p, batch, key)[0])(state.params)
     updates, _ = optimizer.update(grads, state.opt_state, state.params)
     after, stats = loss_fn(jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates), batch, key)
     assert float(after) < float(before)

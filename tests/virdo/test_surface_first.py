@@ -71,10 +71,10 @@ def losses_and_gradients(nominal_packed, deformed_packed, params):
     trainable = {k: params[k] for k in MAIN_PARTS}
     shape = scene_batch(nominal_packed, None, np.int32(1), key, None)
     scene = scene_batch(deformed_packed, nominal_packed, np.int32(0), key, None)
-    pre = jax.value_and_grad(lambda t: pretrain_loss(t, {}, shape, CONFIG)[0])(frozen)
-    main = jax.value_and_grad(lambda t: main_loss(t, frozen, scene, CONFIG)[0])(trainable)
-    stats = main_loss(trainable, frozen, scene, CONFIG)[1]
-    return pre, main, stats, scene
+    pre = jax.jit(jax.value_and_grad(lambda t: pretrain_loss(t, {}, shape, CONFIG)[0]))(frozen)
+    main = jax.jit(jax.value_and_grad(lambda t: main_loss(t, frozen, scene, CONFIG), has_aux=True))(trainable)
+    (main_value, stats), main_grad = main
+    return pre, (main_value, main_grad), stats, scene
 
 
 def test_both_losses_and_their_gradients_are_those_of_the_rows_as_packed():
