@@ -10,7 +10,8 @@ steps after warm-up, each waited on with ``block_until_ready``.
 
 SSD, at the default (``cpu``) preset: scenes and query points per second;
 achieved GFLOP/s, counting 3x the forward multiply-adds (forward + the
-backward's two products per layer) of the force encoder on the contact set,
+backward's two products per layer; the max-pooled STN layer's backward as the
+pool's, ``ssd_step_flops``) of the force encoder on the contact set,
 the hyper-network once, OD on the query and template points, and the
 Chamfer term's distance matrix; the same step split into forward only,
 forward + backward (also for the force encoder's and OD's weights alone), and
@@ -85,7 +86,9 @@ def time_steps(step_fn, state, batch_of_step, repeats: int, warmup: int = 2) -> 
 
 
 def ssd_step_flops(params: dict, config: ssd_config.SSDConfig, num_contacts: int) -> int:
-    """Flops of one SSD train step: 3x the forward of every scene of the batch.
+    """Flops of one SSD train step: 3x the forward of every scene of the batch, less what the
+    max-pooled STN layer's backward skips (``ssd_jax.layers.max_pooled_relu_dense``: 2 K F
+    multiply-adds a contact set, where a dense layer's backward takes 2 C K F).
 
     Forward per scene: the render's count (``ssd_render_flops``) with OD applied
     to ``query_points + template_points`` points, plus the Chamfer distance
@@ -94,7 +97,9 @@ def ssd_step_flops(params: dict, config: ssd_config.SSDConfig, num_contacts: int
     od_points = config.query_points + config.template_points
     forward = ssd_render_flops(params, od_points, num_contacts)
     forward += 2 * 3 * config.template_points * config.surface_points
-    return 3 * config.batch_size * forward
+    pooled = params["force"]["stn_points"][-1]["kernel"].size  # the max-pooled STN layer's K x F
+    sparse_backward = 2 * 2 * pooled * (num_contacts - 1)  # its backward: 2 K F multiply-adds, not 2 C K F
+    return config.batch_size * (3 * forward - sparse_backward)
 
 
 def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: float,

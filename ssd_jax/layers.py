@@ -14,7 +14,9 @@ after the last), a masked mean pool and Linear(-> contact code) + ReLU; then
 Linear([contact code, reaction force] -> force code). Contact sets are padded
 to a common size with a boolean mask; padded points never enter a pool, so
 padding does not change the code. The encoder takes one contact set or a
-batch of them.
+batch of them. The STN's last per-point layer and its max pool are one
+function with the pool's own backward (``max_pooled_relu_dense``), the widest
+layer's weight gradient taken at the pooled points only.
 """
 
 from __future__ import annotations
@@ -99,6 +101,52 @@ def force_encoder_init(keys: Sequence[jax.Array], widths: ForceEncoderWidths) ->
     }
 
 
+@jax.custom_vjp
+def max_pooled_relu_dense(layer: dict, x: jax.Array, mask: jax.Array) -> jax.Array:
+    """The masked max pool of a per-point dense layer and ReLU: (B, C, K) point features, (B, C)
+    bool mask (at least one True per set) -> (B, F), max over the real points c of
+    relu(x[b, c] @ kernel + bias).
+
+    Its gradient is the max pool's: each pooled value's cotangent reaches only the point that
+    holds the maximum (the first, where several hold it) and only where the maximum is positive.
+    Taken as such (a gather of those B x F points for the weights, a scatter back to them for
+    ``x``) it costs B F K multiply-adds, where the dense layer's own backward costs 2 B C K F:
+    for the STN's 128 -> 1024 layer on 16 x 128 contact points, 2M against 537M. (Autodiff of
+    ``jnp.max`` splits a cotangent among tied maxima instead; ties of positive values of a dense
+    layer's outputs do not occur in practice.)
+    """
+    return _max_pooled_forward(layer, x, mask)[0]
+
+
+def _max_pooled_forward(layer: dict, x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(pooled (B, F), index (B, F) int32 of the first real point holding each maximum)."""
+    b, c, k = x.shape
+    h = jax.nn.relu(dense(layer, x.reshape(b * c, k))).reshape(b, c, -1)
+    h = jnp.where(mask[:, :, None], h, -jnp.inf)
+    pooled = jnp.max(h, axis=1)
+    points = jnp.arange(c, dtype=jnp.int32)[None, :, None]
+    first = jnp.min(jnp.where(h == pooled[:, None, :], points, c), axis=1)
+    return pooled, first
+
+
+def _max_pooled_vjp_forward(layer, x, mask):
+    pooled, first = _max_pooled_forward(layer, x, mask)
+    return pooled, (layer["kernel"], x, pooled, first)
+
+
+def _max_pooled_vjp_backward(residuals, cotangent):
+    kernel, x, pooled, first = residuals
+    delta = jnp.where(pooled > 0, cotangent, 0.0)  # (B, F): the ReLU passes positive maxima only
+    chosen = jnp.take_along_axis(x, first[:, :, None], axis=1)  # (B, F, K): each maximum's point
+    layer_grad = {"kernel": jnp.einsum("bfk,bf->kf", chosen, delta), "bias": jnp.sum(delta, axis=0)}
+    sets = jnp.broadcast_to(jnp.arange(x.shape[0])[:, None], first.shape)
+    x_grad = jnp.zeros_like(x).at[sets, first].add(delta[:, :, None] * kernel.T[None])
+    return layer_grad, x_grad, None
+
+
+max_pooled_relu_dense.defvjp(_max_pooled_vjp_forward, _max_pooled_vjp_backward)
+
+
 def _per_point(layer_fn, x: jax.Array) -> jax.Array:
     """A row-wise function on (B, C, d) points as one (B * C, d) matrix (one GEMM per layer)."""
     b, c = x.shape[:2]
@@ -129,8 +177,9 @@ def force_encoder(
         code, contact_code = force_encoder(params, contact[None], contact_mask[None], force[None])
         return code[0], contact_code[0]
     mask = contact_mask[:, :, None]
-    h = _per_point(lambda x: relu_mlp(params["stn_points"], x, final_relu=True), contact)
-    h = jnp.max(jnp.where(mask, h, -jnp.inf), axis=1)
+    *inner, last = params["stn_points"]
+    h = _per_point(lambda x: relu_mlp(inner, x, final_relu=True), contact) if inner else contact
+    h = max_pooled_relu_dense(last, h, contact_mask)
     transform = relu_mlp(params["stn_head"], h).reshape(-1, 3, 3) + jnp.eye(3, dtype=h.dtype)
     # (B, C, 3) x (B, 3, 3) as three-term sums: a tiny batched matmul costs more than it computes.
     moved = jnp.sum(contact[:, :, :, None] * transform[:, None, :, :], axis=2)

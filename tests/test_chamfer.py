@@ -197,6 +197,31 @@ def test_nearest_index_matches_brute_force():
     np.testing.assert_array_equal(found, expected)
 
 
+def float32_first_nearest(a: np.ndarray, b: np.ndarray, b_mask: np.ndarray) -> np.ndarray:
+    """NumPy's argmin (the first of equal minima) over the float32 sums of squared differences."""
+    a, b = a.astype(np.float32), b.astype(np.float32)
+    dist = sum((a[:, None, k] - b[None, :, k]) ** 2 for k in range(3))
+    return np.where(b_mask[None], dist, np.float32(np.inf)).argmin(1)
+
+
+@pytest.mark.parametrize("num_b", [333, 7000, 33000])
+def test_nearest_index_is_argmins_first_index_among_tied_points(num_b):
+    """Exact ties (copies of one point in b, at indices below and above a masked copy) go to the
+    first real copy; 33,000 candidates are past the two-pass search's 15-bit index and take
+    ``argmin``."""
+    rng = np.random.default_rng(num_b)
+    b = rng.uniform(-1, 1, (num_b, 3)).astype(np.float32)
+    a = rng.uniform(-1, 1, (64, 3)).astype(np.float32)
+    copies = np.array([5, 9, 300, num_b - 1])
+    b[copies] = b[copies[0]]
+    a[:8] = b[copies[0]] + np.float32(1e-3)
+    b_mask = rng.uniform(size=num_b) < 0.9
+    b_mask[copies] = [False, True, True, True]
+    found = chamfer.nearest_index(a, b, b_mask, chunk_size=48)
+    np.testing.assert_array_equal(found, float32_first_nearest(a, b, b_mask))
+    assert np.all(np.asarray(found[:8]) == 9)
+
+
 @functools.cache
 def grid_cloud(shape=(28, 28, 26)) -> np.ndarray:
     """(20384, 3) float32 points of a regular grid over [-1, 1]^3, spacing >= 0.074."""

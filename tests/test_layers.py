@@ -52,3 +52,55 @@ def test_force_encoder_matches_a_numpy_forward_pass():
     alone, _ = layers.force_encoder(params, other[:2], other_mask[:2], -force)
     np.testing.assert_allclose(batch_codes[0], code, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(batch_codes[1], alone, rtol=1e-5, atol=1e-6)
+
+
+def pooled_numpy(kernel, bias, x, mask):
+    """max over the real points of relu(x @ kernel + bias), float64: (B, C, K) -> (B, F)."""
+    h = np.maximum(x @ kernel + bias, 0.0)
+    return np.where(mask[:, :, None], h, -np.inf).max(axis=1)
+
+
+def test_max_pooled_layer_gradient_is_the_max_pools():
+    """Its hand-written backward against autodiff of the plain ``jnp.max`` form and against central
+    differences in float64; padded points (set to large values) and a feature that no real point
+    turns on get no gradient."""
+    rng = np.random.default_rng(3)
+    b, c, k, f = 3, 7, 5, 6
+    layer = {"kernel": rng.normal(size=(k, f)).astype(np.float32), "bias": rng.normal(size=f).astype(np.float32)}
+    layer["bias"][0] = -100.0  # feature 0: off at every real point
+    x = rng.normal(size=(b, c, k)).astype(np.float32)
+    mask = np.ones((b, c), bool)
+    mask[0, 4:] = mask[2, 1:] = False
+    x[~mask] = 30.0  # padded points would win every maximum
+    cotangent = rng.normal(size=(b, f)).astype(np.float32)
+
+    def plain(layer, x):
+        h = jax.nn.relu(x @ layer["kernel"] + layer["bias"])
+        return jax.numpy.max(jax.numpy.where(mask[:, :, None], h, -jax.numpy.inf), axis=1)
+
+    pooled = layers.max_pooled_relu_dense(layer, x, mask)
+    np.testing.assert_allclose(pooled, pooled_numpy(layer["kernel"], layer["bias"], x, mask), rtol=1e-5)
+    grads = jax.grad(lambda lay, x: jax.numpy.sum(cotangent * layers.max_pooled_relu_dense(lay, x, mask)),
+                     argnums=(0, 1))(layer, x)
+    reference = jax.grad(lambda lay, x: jax.numpy.sum(cotangent * plain(lay, x)), argnums=(0, 1))(layer, x)
+    for got, want in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(reference)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert not np.any(np.asarray(grads[1])[~mask]) and not np.any(np.asarray(grads[0]["kernel"])[:, 0])
+
+    def objective(kernel, bias, points):
+        return float(np.sum(cotangent * pooled_numpy(kernel, bias, points, mask)))
+
+    kernel, bias, points, step = (layer["kernel"].astype(np.float64), layer["bias"].astype(np.float64),
+                                  x.astype(np.float64), 1e-6)
+    for row, col in ((0, 1), (3, 4), (4, 5)):
+        bumped = [kernel.copy(), kernel.copy()]
+        bumped[0][row, col] += step
+        bumped[1][row, col] -= step
+        difference = (objective(bumped[0], bias, points) - objective(bumped[1], bias, points)) / (2 * step)
+        assert float(grads[0]["kernel"][row, col]) == pytest.approx(difference, rel=1e-4, abs=1e-5)
+    for index in ((0, 2, 1), (1, 6, 0), (2, 0, 3)):
+        bumped = [points.copy(), points.copy()]
+        bumped[0][index] += step
+        bumped[1][index] -= step
+        difference = (objective(kernel, bias, bumped[0]) - objective(kernel, bias, bumped[1])) / (2 * step)
+        assert float(grads[1][index]) == pytest.approx(difference, rel=1e-4, abs=1e-5)
