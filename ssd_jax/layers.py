@@ -110,8 +110,8 @@ def max_pooled_relu_dense(layer: dict, x: jax.Array, mask: jax.Array) -> jax.Arr
     Its gradient is the max pool's: each pooled value's cotangent reaches only the point that
     holds the maximum (the first, where several hold it) and only where the maximum is positive.
     Taken as such (a gather of those B x F points for the weights, a scatter back to them for
-    ``x``) it costs B F K multiply-adds, where the dense layer's own backward costs 2 B C K F:
-    for the STN's 128 -> 1024 layer on 16 x 128 contact points, 2M against 537M. (Autodiff of
+    ``x``) it costs 2 B F K multiply-adds, where the dense layer's own backward costs 2 B C K F:
+    for the STN's 128 -> 1024 layer on 16 x 128 contact points, 4M against 537M. (Autodiff of
     ``jnp.max`` splits a cotangent among tied maxima instead; ties of positive values of a dense
     layer's outputs do not occur in practice.)
     """

@@ -61,7 +61,7 @@ def test_render_latency_quick_writes_valid_json(tmp_path):
     assert virdo["single_ms"] >= virdo["grid_eval_ms"]
 
 
-def test_train_step_flops_count_three_forward_passes_of_the_batch():
+def test_train_step_flops_count_three_forward_passes_less_the_max_pools_backward():
     from ssd_jax.ssd import config as ssd_config
 
     params = tiny_ssd_params()
@@ -70,7 +70,9 @@ def test_train_step_flops_count_three_forward_passes_of_the_batch():
     contacts = 4
     # one scene's forward: the render's count on 15 OD points + 3 multiply-adds per Chamfer pair
     forward = 2 * (27 * contacts + 36 + 9 * contacts + 20 + 84 + 144 + 36 * 15) + 2 * 3 * 5 * 7
-    assert train_throughput.ssd_step_flops(params, config, contacts) == 3 * 2 * forward
+    # the max-pooled STN layer (3 x 4): its backward takes 2 * 3 * 4 multiply-adds, not 2 * 4 * 3 * 4
+    skipped = 2 * (2 * contacts * 12 - 2 * 12)
+    assert train_throughput.ssd_step_flops(params, config, contacts) == 2 * (3 * forward - skipped)
 
 
 def test_train_throughput_quick_writes_valid_json(tmp_path):
