@@ -128,9 +128,13 @@ def _first_nearest(a: jax.Array, b: jax.Array, penalty: jax.Array) -> jax.Array:
         return jnp.min(best, axis=1)
 
     bucket = (folded(lambda pattern, column: (pattern & ~low) | column) & ~low)[:, None]
-    in_bucket = lambda pattern, column: jnp.where(  # noqa: E731
-        (pattern & ~low) == bucket, ((pattern & low) << bits) | column, jnp.iinfo(jnp.int32).max)
-    return folded(in_bucket) & low
+
+    def within_bucket(pattern: jax.Array, column: jax.Array) -> jax.Array:
+        """(low bits, then the column) where the pattern is in the row's bucket, else the largest key."""
+        return jnp.where((pattern & ~low) == bucket, ((pattern & low) << bits) | column,
+                         jnp.iinfo(jnp.int32).max)
+
+    return folded(within_bucket) & low
 
 
 def one_way(

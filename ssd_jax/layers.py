@@ -115,22 +115,23 @@ def max_pooled_relu_dense(layer: dict, x: jax.Array, mask: jax.Array) -> jax.Arr
     ``jnp.max`` splits a cotangent among tied maxima instead; ties of positive values of a dense
     layer's outputs do not occur in practice.)
     """
-    return _max_pooled_forward(layer, x, mask)[0]
+    return jnp.max(_masked_features(layer, x, mask), axis=1)
 
 
-def _max_pooled_forward(layer: dict, x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(pooled (B, F), index (B, F) int32 of the first real point holding each maximum)."""
+def _masked_features(layer: dict, x: jax.Array, mask: jax.Array) -> jax.Array:
+    """(B, C, F) relu(x @ kernel + bias), -inf at the padded points."""
     b, c, k = x.shape
     h = jax.nn.relu(dense(layer, x.reshape(b * c, k))).reshape(b, c, -1)
-    h = jnp.where(mask[:, :, None], h, -jnp.inf)
-    pooled = jnp.max(h, axis=1)
-    points = jnp.arange(c, dtype=jnp.int32)[None, :, None]
-    first = jnp.min(jnp.where(h == pooled[:, None, :], points, c), axis=1)
-    return pooled, first
+    return jnp.where(mask[:, :, None], h, -jnp.inf)
 
 
 def _max_pooled_vjp_forward(layer, x, mask):
-    pooled, first = _max_pooled_forward(layer, x, mask)
+    """The pooled values, and for the backward the index (B, F) of the first real point holding
+    each maximum."""
+    h = _masked_features(layer, x, mask)
+    pooled = jnp.max(h, axis=1)
+    points = jnp.arange(x.shape[1], dtype=jnp.int32)[None, :, None]
+    first = jnp.min(jnp.where(h == pooled[:, None, :], points, x.shape[1]), axis=1)
     return pooled, (layer["kernel"], x, pooled, first)
 
 
