@@ -53,6 +53,52 @@ def dense(layer: dict, x: jax.Array) -> jax.Array:
     return x @ layer["kernel"] + layer["bias"]
 
 
+def materialized_transpose(matrix: jax.Array) -> jax.Array:
+    """matrix.T (2-d) as a new row-major array, not a transposed view of the same buffer.
+
+    XLA folds a plain transpose into its consumer (a dot's dimension numbers, a
+    fusion's strided reads); a matrix product on the CPU then runs in its slow
+    transposed-operand form, or an elementwise fusion reads a small matrix
+    column-wise once per row of a large one. A gather of the elements in
+    transposed order is not folded, and costs one pass over ``matrix``.
+    """
+    rows, cols = matrix.shape
+    order = (jnp.arange(cols)[:, None] + cols * jnp.arange(rows)[None, :]).reshape(-1)
+    return jnp.take(matrix.reshape(-1), order).reshape(cols, rows)
+
+
+@jax.custom_vjp
+def feature_major_matmul(kernel: jax.Array, features: jax.Array) -> jax.Array:
+    """kernel.T @ features: a dense layer on feature-major points, (K, F) kernel, (K, N) -> (F, N).
+
+    Every product of the forward and backward passes has its operands in the
+    orientation the CPU runs at full speed: the forward multiplies a
+    materialized kernel.T; the kernel's gradient contracts the two arrays'
+    point axes, their minor ones (``features @ g.T``); the features' gradient
+    is ``kernel @ g``. The same layer on point-major (N, K) rows takes its
+    kernel gradient as ``x.T @ g``, over the major axis of both, which runs
+    well below GEMM speed on the CPU.
+    """
+    return materialized_transpose(kernel) @ features
+
+
+def _feature_major_forward(kernel, features):
+    return feature_major_matmul(kernel, features), (kernel, features)
+
+
+def _feature_major_backward(residuals, cotangent):
+    kernel, features = residuals
+    return jnp.einsum("kn,fn->kf", features, cotangent), kernel @ cotangent
+
+
+feature_major_matmul.defvjp(_feature_major_forward, _feature_major_backward)
+
+
+def feature_major_dense(layer: dict, features: jax.Array) -> jax.Array:
+    """``dense`` on feature-major points: (fan_in, N) -> (fan_out, N), kernel.T @ x + bias."""
+    return feature_major_matmul(layer["kernel"], features) + layer["bias"][:, None]
+
+
 def mlp_init(key: jax.Array, widths: Sequence[int]) -> list[dict]:
     """PyTorch-default dense layers widths[0] -> widths[1] -> ... -> widths[-1]."""
     keys = jax.random.split(key, len(widths) - 1)
@@ -141,7 +187,8 @@ def _max_pooled_vjp_backward(residuals, cotangent):
     chosen = jnp.take_along_axis(x, first[:, :, None], axis=1)  # (B, F, K): each maximum's point
     layer_grad = {"kernel": jnp.einsum("bfk,bf->kf", chosen, delta), "bias": jnp.sum(delta, axis=0)}
     sets = jnp.broadcast_to(jnp.arange(x.shape[0])[:, None], first.shape)
-    x_grad = jnp.zeros_like(x).at[sets, first].add(delta[:, :, None] * kernel.T[None])
+    rows = materialized_transpose(kernel)  # (F, K): each feature's weights, contiguous
+    x_grad = jnp.zeros_like(x).at[sets, first].add(delta[:, :, None] * rows[None])
     return layer_grad, x_grad, None
 
 

@@ -104,3 +104,27 @@ def test_max_pooled_layer_gradient_is_the_max_pools():
         bumped[1][index] -= step
         difference = (objective(kernel, bias, bumped[0]) - objective(kernel, bias, bumped[1])) / (2 * step)
         assert float(grads[1][index]) == pytest.approx(difference, rel=1e-4, abs=1e-5)
+
+
+def test_materialized_transpose_is_the_transpose():
+    matrix = np.arange(12, dtype=np.float32).reshape(3, 4)
+    np.testing.assert_array_equal(layers.materialized_transpose(matrix), matrix.T)
+    np.testing.assert_array_equal(jax.jit(layers.materialized_transpose)(matrix[:, :1]), matrix[:, :1].T)
+
+
+def test_feature_major_dense_and_its_gradients_are_a_dense_layers():
+    """Value and gradients against numpy written out by hand (float64): y = W^T x + b on (K, N)
+    columns, so for the objective sum(c * y): dW = x c^T, db = sum_n c, dx = W c."""
+    rng = np.random.default_rng(4)
+    k, f, n = 5, 7, 11
+    layer = {"kernel": rng.normal(size=(k, f)).astype(np.float32), "bias": rng.normal(size=f).astype(np.float32)}
+    features = rng.normal(size=(k, n)).astype(np.float32)
+    cotangent = rng.normal(size=(f, n)).astype(np.float32)
+    kernel, bias, x, c = (a.astype(np.float64) for a in (layer["kernel"], layer["bias"], features, cotangent))
+    np.testing.assert_allclose(layers.feature_major_dense(layer, features), kernel.T @ x + bias[:, None],
+                               rtol=1e-5, atol=1e-5)
+    grads = jax.jit(jax.grad(lambda lay, x: jax.numpy.sum(cotangent * layers.feature_major_dense(lay, x)),
+                             argnums=(0, 1)))(layer, features)
+    np.testing.assert_allclose(grads[0]["kernel"], x @ c.T, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(grads[0]["bias"], c.sum(axis=1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(grads[1], kernel @ c, rtol=1e-5, atol=1e-5)

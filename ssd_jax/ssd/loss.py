@@ -15,7 +15,8 @@ Scene terms are averaged over the batch. Each step draws a fixed number of
 query points, template vertices and surface points per scene (uniformly, with
 replacement, from the scene's real points), so shapes never change. The
 networks run on the whole batch at once (``model``'s batched forms: every
-per-point layer one matrix product over all scenes' points).
+per-point layer one matrix product over all scenes' points; OD on feature-major
+activations, ``model.apply_od_feature_major``).
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def loss(params, config: SSDConfig, scenes: dict, template: jax.Array, key: jax.
     surface = _rows(scenes["surface"], surface_index)
     z = model.force_code(params, scenes["contact"], scenes["contact_mask"], scenes["force"])
     theta = model.modulation(params, scenes["object_id"], z)  # (B, 2 * depth, width)
-    displacement = model.apply_od(params, theta, jnp.concatenate([query, vertices], axis=1))
+    displacement = model.apply_od_feature_major(params, theta, jnp.concatenate([query, vertices], axis=1))
     moved_query = query + displacement[:, : config.query_points]
     moved_vertices = vertices + displacement[:, config.query_points :]
     l_vec = jnp.mean(jnp.sum((moved_query - target) ** 2, axis=-1))

@@ -113,8 +113,9 @@ def apply_od(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
     (B, N, 3) of (B, N, 3) points, scene b under theta[b] (B, 2 * od_depth, od_width).
 
     The batched form runs every layer as one (B * N, width) matrix product (OD's
-    weights are shared; only gamma and beta differ per shape), so its weight
-    gradients stay plain matrix products.
+    weights are shared; only gamma and beta differ per shape). This row-major
+    form is the fastest forward pass (rendering, the state estimate's search);
+    training differentiates ``apply_od_feature_major``, the same function.
     """
     if points.ndim == 2:
         return apply_od(params, theta[None], points[None])[0]
@@ -126,6 +127,27 @@ def apply_od(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
         pre = layers.dense(layer, h).reshape(b, n, -1)
         h = jax.nn.relu(pre * (1.0 + gamma) + beta).reshape(b * n, -1)
     return layers.dense(params["od"]["output"], h).reshape(b, n, 3)
+
+
+def apply_od_feature_major(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
+    """``apply_od`` of a batch, (B, N, 3) points and (B, 2 * od_depth, od_width) theta -> (B, N, 3),
+    computed on feature-major (width, B * N) activations for its gradient.
+
+    Every layer is ``layers.feature_major_dense``: its forward and both
+    gradients run as full-speed CPU matrix products, where the row-major
+    layers' kernel gradients contract the long point axis in the slow
+    transposed form. Measured on the SSD step (16 scenes x 1,024 points), the
+    step runs about 10 % faster this way; the forward alone runs about 20 %
+    slower than ``apply_od``'s, which rendering uses.
+    """
+    b, n, _ = points.shape
+    first = params["od"]["hidden"][0]["kernel"].shape[0]
+    h = layers.materialized_transpose(positional_encoding(points.reshape(b * n, 3), (first - 3) // 6))
+    for depth, layer in enumerate(params["od"]["hidden"]):
+        gamma, beta = theta[:, 2 * depth].T[:, :, None], theta[:, 2 * depth + 1].T[:, :, None]  # (w, B, 1)
+        pre = layers.feature_major_dense(layer, h).reshape(-1, b, n)
+        h = jax.nn.relu(pre * (1.0 + gamma) + beta).reshape(-1, b * n)
+    return layers.feature_major_dense(params["od"]["output"], h).T.reshape(b, n, 3)
 
 
 def displace(params: Params, object_id: jax.Array, z: jax.Array, points: jax.Array) -> jax.Array:

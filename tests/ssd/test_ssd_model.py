@@ -1,5 +1,7 @@
 """Tests of the SSD networks against a NumPy reference and their invariants."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -131,6 +133,37 @@ def test_displace_jit_equals_eager_and_vmap_equals_loop(smoke_params):
     looped = np.stack([model.displace(smoke_params, ids[k], codes[k], points[k]) for k in range(4)])
     np.testing.assert_allclose(batched, looped, rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(eager))) > 1e-3  # a real displacement, not a trivially zero one
+
+
+@pytest.mark.parametrize("bands", [0, 2])
+def test_feature_major_od_is_the_same_function_with_the_same_gradients(bands):
+    """Training's OD (feature-major activations, hand-written matrix-product gradients) against the
+    NumPy reference for values and against autodiff of the row-major ``apply_od`` for gradients."""
+    config = ssd_config.preset("smoke", od_frequency_bands=bands)
+    params = model.init(jax.random.PRNGKey(7), config, num_objects=3)
+    params["od"]["output"]["kernel"] = params["od"]["output"]["kernel"] * 1e3
+    params["hyper"][-1]["kernel"] = params["hyper"][-1]["kernel"] * 10
+    rng = np.random.default_rng(8)
+    points = jnp.asarray(rng.uniform(-1, 1, (3, 20, 3)), jnp.float32)
+    codes = jnp.asarray(rng.normal(size=(3, config.force_code_size)), jnp.float32)
+    ids = jnp.array([2, 0, 2])
+    theta = model.modulation(params, ids, codes)
+    batched = model.apply_od_feature_major(params, theta, points)
+    for k in range(3):
+        reference = numpy_displace(params, int(ids[k]), np.asarray(codes[k]), np.asarray(points[k]))
+        np.testing.assert_allclose(batched[k], reference, rtol=1e-4, atol=1e-5)
+    weights = jnp.asarray(rng.normal(size=(3, 20, 3)), jnp.float32)
+
+    def objective(apply, od, theta):
+        return jnp.sum(weights * apply({"od": od}, theta, points) ** 2)
+
+    grads = jax.jit(jax.grad(functools.partial(objective, model.apply_od_feature_major), argnums=(0, 1)))(
+        params["od"], theta)
+    reference = jax.grad(functools.partial(objective, model.apply_od), argnums=(0, 1))(params["od"], theta)
+    for got, want in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(reference)):
+        scale = float(jnp.max(jnp.abs(want)))
+        assert scale > 0
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * scale)
 
 
 def test_displacement_is_about_zero_at_init():
