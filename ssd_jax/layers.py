@@ -6,6 +6,11 @@ is a list of them. Initialisers take a PRNG key:
     torch_linear(key, fan_in, fan_out, scale=1)   U(+-scale/sqrt(fan_in)), PyTorch's Linear
     he_normal(key, fan_in, fan_out, scale=1)      N(0, 2/fan_in) * scale^2 kernel, zero bias
 
+``dense`` applies a layer to row-major (..., fan_in) points;
+``feature_major_dense`` to feature-major (fan_in, N) columns, with a backward
+whose every product runs at full speed on the CPU (training's form of a wide
+per-point network).
+
 The force encoder F of VIRDO, which SSD reuses (DESIGN.md, "The method"):
 contact points (C, 3) -> STN3d (per-point ``stn_points`` widths, masked max
 pool, ``stn_head`` widths -> 9, plus the identity) gives a 3x3 transform; the

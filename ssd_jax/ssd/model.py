@@ -137,8 +137,8 @@ def apply_od_feature_major(params: Params, theta: jax.Array, points: jax.Array) 
     gradients run as full-speed CPU matrix products, where the row-major
     layers' kernel gradients contract the long point axis in the slow
     transposed form. Measured on the SSD step (16 scenes x 1,024 points), the
-    step runs about 10 % faster this way; the forward alone runs about 20 %
-    slower than ``apply_od``'s, which rendering uses.
+    step runs 4-9 % faster this way (interleaved runs); the forward alone runs
+    about 20 % slower than ``apply_od``'s, which rendering uses.
     """
     b, n, _ = points.shape
     first = params["od"]["hidden"][0]["kernel"].shape[0]
