@@ -112,7 +112,7 @@ def test_materialized_transpose_is_the_transpose():
     np.testing.assert_array_equal(jax.jit(layers.materialized_transpose)(matrix[:, :1]), matrix[:, :1].T)
 
 
-def test_feature_major_dense_and_its_gradients_are_a_dense_layers():
+def test_feature_major_dense_and_its_gradients_match_a_dense_layer():
     """Value and gradients against numpy written out by hand (float64): y = W^T x + b on (K, N)
     columns, so for the objective sum(c * y): dW = x c^T, db = sum_n c, dx = W c."""
     rng = np.random.default_rng(4)
