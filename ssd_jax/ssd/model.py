@@ -108,6 +108,13 @@ def modulation(params: Params, object_id: jax.Array, z: jax.Array) -> jax.Array:
     return theta.reshape(*theta.shape[:-1], -1, width)
 
 
+def _encoded_rows(params: Params, points: jax.Array) -> jax.Array:
+    """OD's input rows of (B, N, 3) points: (B * N, 3 + 6 L), the frequency bands L read from the
+    width of OD's first kernel."""
+    bands = (params["od"]["hidden"][0]["kernel"].shape[0] - 3) // 6
+    return positional_encoding(points.reshape(-1, 3), bands)
+
+
 def apply_od(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
     """OD(points; theta): (N, 3) displacements of (N, 3) points under one shape's theta, or
     (B, N, 3) of (B, N, 3) points, scene b under theta[b] (B, 2 * od_depth, od_width).
@@ -120,8 +127,7 @@ def apply_od(params: Params, theta: jax.Array, points: jax.Array) -> jax.Array:
     if points.ndim == 2:
         return apply_od(params, theta[None], points[None])[0]
     b, n, _ = points.shape
-    first = params["od"]["hidden"][0]["kernel"].shape[0]
-    h = positional_encoding(points.reshape(b * n, 3), (first - 3) // 6)
+    h = _encoded_rows(params, points)
     for depth, layer in enumerate(params["od"]["hidden"]):
         gamma, beta = theta[:, 2 * depth, None, :], theta[:, 2 * depth + 1, None, :]  # (B, 1, w)
         pre = layers.dense(layer, h).reshape(b, n, -1)
@@ -141,8 +147,7 @@ def apply_od_feature_major(params: Params, theta: jax.Array, points: jax.Array) 
     about 20 % slower than ``apply_od``'s, which rendering uses.
     """
     b, n, _ = points.shape
-    first = params["od"]["hidden"][0]["kernel"].shape[0]
-    h = layers.materialized_transpose(positional_encoding(points.reshape(b * n, 3), (first - 3) // 6))
+    h = layers.materialized_transpose(_encoded_rows(params, points))  # (E, B * N)
     for depth, layer in enumerate(params["od"]["hidden"]):
         gamma, beta = theta[:, 2 * depth].T[:, :, None], theta[:, 2 * depth + 1].T[:, :, None]  # (w, B, 1)
         pre = layers.feature_major_dense(layer, h).reshape(-1, b, n)
