@@ -5,16 +5,15 @@ SSD is trained once on every scene of the *other* objects (the base run, in
 ``results/object_gen/adapt_base/`` for the paper's target, reused by every k).
 For split k (``object_gen``'s: the target's nominal shape plus k of its
 deformations in training), ``ssd_jax.ssd.adapt`` fits the target's code to
-those k + 1 scenes, the networks frozen, then fine-tunes every parameter on
-them where the validation below chose it, and the adapted model reconstructs
-the split's test scenes.
+those k + 1 scenes, with the networks frozen or, where the validation below
+chose it, fitted with the code in the same loop at a small rate, and the
+adapted model reconstructs the split's test scenes.
 
 The adaptation's settings are chosen on a validation scene carved out of the
 split's own training scenes, never on its test scenes: the last of the
 target's k deformed training scenes is held out, each of ``CANDIDATES`` (the
-code alone, then the code followed by fine-tuning every parameter for a few
-hundred steps at two rates, or every parameter but the force encoder's at a
-higher rate) adapts to the other k scenes, and the one with
+code alone, or the code and every network together for 100, 200 or 400
+steps at two network rates) adapts to the other k scenes, and the one with
 the lowest Chamfer distance on the held-out scene adapts to all k + 1. With
 k = 0 there is nothing to hold out and the code alone is fitted. Retraining is the ordinary
 ``object_gen`` run of the same split (its metrics.json in
@@ -50,16 +49,17 @@ from ssd_jax.virdo.adapt import adapt as virdo_adapt
 
 NO_FORCE_ENCODER = ("alpha", "hyper", "od")  # fine-tuned parts with the force encoder frozen
 
+JOINT_CODE_LR = 1e-2  # the code's rate when it is fitted together with the networks (the code fit's own)
+
 CANDIDATES = (  # the adaptations the validation scene chooses among
     AdaptConfig(),
-    AdaptConfig(finetune_steps=200, finetune_lr=1e-5),
-    AdaptConfig(finetune_steps=200, finetune_lr=1e-4),
-    AdaptConfig(finetune_steps=600, finetune_lr=1e-5),
-    AdaptConfig(finetune_steps=600, finetune_lr=1e-4),
-    # With the force encoder frozen a step skips its backward pass: 1,200 such steps took about
-    # as long as 600 of every parameter (k = 3's validation: 26 s against 33 s, compiling included).
-    AdaptConfig(finetune_steps=600, finetune_lr=3e-4, finetune_parts=NO_FORCE_ENCODER),
-    AdaptConfig(finetune_steps=1200, finetune_lr=3e-4, finetune_parts=NO_FORCE_ENCODER),
+    # The code and every network together in one loop (one compilation; the code at its own rate).
+    # Against the code first and then fine-tuning (300 + 200 steps at 1e-4), on the held-out scenes of
+    # k = 3 and 4: CD x 1e3 0.0802 and 0.0722 against 0.0900 and 0.0789, in 14.5 and 15.6 s
+    # against 22.5 and 25.7 s. At most 400 steps: a cold adaptation stays under 7 % of retraining
+    # (k = 4, 400 steps: 20.1 s against 309 s).
+    *(AdaptConfig(code_steps=0, finetune_steps=steps, finetune_lr=rate, finetune_code_lr=JOINT_CODE_LR)
+      for steps in (100, 200, 400) for rate in (1e-4, 3e-4)),
 )
 
 
@@ -69,23 +69,24 @@ def config_fields(config) -> dict:
             for name, value in dataclasses.asdict(config).items()}
 
 
-def validation_cd(base, nominal, deformed, held_out, config: AdaptConfig, eval_points: int) -> float | None:
-    """CD x 1e3 on ``held_out`` of ``base`` adapted to ``nominal`` and ``deformed`` (None: it failed)."""
+def validation_run(base, nominal, deformed, held_out, config: AdaptConfig, eval_points: int) -> dict:
+    """{"validation_cd": CD x 1e3 on ``held_out`` of ``base`` adapted to ``nominal`` and ``deformed``
+    (None: it failed), "seconds": that adaptation's}."""
     adapted = adapt(base, nominal, deformed, config)
     outputs = list(methods.get("ssd").reconstruct(adapted, [held_out]))
     per_scene, _ = scoring.score_all(outputs, [held_out], eval_points, scoring.EVAL_SEED)
-    return per_scene[0]["cd"] if per_scene else None
+    return {"validation_cd": per_scene[0]["cd"] if per_scene else None, "seconds": float(adapted.train_seconds)}
 
 
 def choose_adaptation(base, nominal, deformed, eval_points: int) -> tuple[AdaptConfig, dict]:
-    """(the chosen AdaptConfig, {"held_out": its label, "candidates": one {config, validation_cd} per
-    candidate}): the last deformed training scene held out, the others adapted to; with none, the code
-    alone and no candidates."""
+    """(the chosen AdaptConfig, {"held_out": its label, "candidates": one {config, validation_cd,
+    seconds} per candidate}): the last deformed training scene held out, the others adapted to, the
+    lowest CD chosen; with none, the code alone and no candidates."""
     if not deformed:
         return AdaptConfig(), {"held_out": None, "candidates": []}
     held_out, rest = deformed[-1], list(deformed[:-1])
     tried = [{"config": config_fields(candidate),
-              "validation_cd": validation_cd(base, nominal, rest, held_out, candidate, eval_points)}
+              **validation_run(base, nominal, rest, held_out, candidate, eval_points)}
              for candidate in CANDIDATES]
     scored = [(entry["validation_cd"], k) for k, entry in enumerate(tried) if entry["validation_cd"] is not None]
     chosen = CANDIDATES[min(scored)[1]] if scored else AdaptConfig()
@@ -127,9 +128,8 @@ def render_table(document: dict) -> str:
     return (f"# A new object without retraining: target {document['options']['target']}, k = "
             f"{document['options'].get('k', 0)}\n\n{DISPLAY[method]} trained once without the target (base run: "
             f"{facts['base_train_seconds']:.0f} s), then the target's code fitted to its k + 1 training scenes "
-            f"({config['code_steps']} Adam steps at {config['code_lr']:g}"
-            f"{finetune_text(config)}"
-            "), against retraining on the split. " + validation_text(facts.get("validation"), method) + "Test scenes: "
+            f"({schedule_text(config)}), against retraining on the split. "
+            + validation_text(facts.get("validation"), method) + "Test scenes: "
             f"{document['num_test_scenes']}.\n\n" + markdown_table(header, [cells]) + "\n")
 
 
@@ -154,24 +154,37 @@ def parts_text(config: dict) -> str:
 
 
 def steps_text(config: dict) -> str:
-    """A fine-tuning's 'N fine-tuning steps at LR' (and the parts, unless every parameter)."""
+    """A fine-tuning's 'N fine-tuning steps at LR' (and the parts, unless every parameter), or
+    'N joint steps at LR (code at LR)' where the code is fitted in the same loop at its own rate."""
     if not config.get("finetune_steps"):
         return "0 fine-tuning steps"
-    parts = parts_text(config)
-    return (f"{config['finetune_steps']} fine-tuning steps at {config['finetune_lr']:g}"
-            + ("" if parts == "every parameter" else f" ({parts})"))
+    joint = config.get("finetune_code_lr") is not None
+    notes = [] if parts_text(config) == "every parameter" else [parts_text(config)]
+    notes += [f"code at {config['finetune_code_lr']:g}"] if joint else []
+    return (f"{config['finetune_steps']} {'joint' if joint else 'fine-tuning'} steps at {config['finetune_lr']:g}"
+            + (f" ({', '.join(notes)})" if notes else ""))
 
 
 def fitted_text(config: dict) -> str:
-    """What an adaptation fitted, for the report: 'code only' or 'code, then N fine-tuning steps at LR'."""
-    return "code, then " + steps_text(config) if config.get("finetune_steps") else "code only"
-
-
-def finetune_text(config: dict) -> str:
-    """', then N on PARTS at LR' for an adaptation that fine-tunes, else ''."""
+    """What an adaptation fitted, for the report: 'code only', 'code, then N fine-tuning steps at LR'
+    or 'code and networks, N joint steps at LR (code at LR)'."""
     if not config.get("finetune_steps"):
-        return ""
-    return f", then {config['finetune_steps']} on {parts_text(config)} at {config['finetune_lr']:g}"
+        return "code only"
+    return ("code, then " if config.get("code_steps") else "code and networks, ") + steps_text(config)
+
+
+def schedule_text(config: dict) -> str:
+    """The table's account of the fit: 'N Adam steps at LR[, then M on PARTS at LR]' or 'M Adam steps
+    on PARTS at once, the code at LR and the networks at LR'."""
+    code = f"{config['code_steps']} Adam steps at {config['code_lr']:g}" if config.get("code_steps") else ""
+    if not config.get("finetune_steps"):
+        return code
+    if config.get("finetune_code_lr") is not None:
+        together = (f"{config['finetune_steps']} Adam steps on {parts_text(config)} at once, the code "
+                    f"at {config['finetune_code_lr']:g} and the networks at {config['finetune_lr']:g}")
+        return f"{code}, then {together}" if code else together
+    tuned = f"{config['finetune_steps']} on {parts_text(config)} at {config['finetune_lr']:g}"
+    return f"{code}, then {tuned}" if code else tuned
 
 
 def validation_text(validation: dict | None, method: str = "ssd") -> str:
@@ -182,6 +195,7 @@ def validation_text(validation: dict | None, method: str = "ssd") -> str:
         return "No deformed training scene to validate on: the code alone. "
     tried = "; ".join(f"{steps_text(c['config'])}: "
                       + (f"{c['validation_cd']:.4f}" if c["validation_cd"] is not None else "failed")
+                      + (f" in {c['seconds']:.1f} s" if "seconds" in c else "")
                       for c in validation["candidates"])
     return (f"Chosen on the held-out training scene {validation['held_out']} (CD x 1e3, adapted to the other "
             f"training scenes; {validation['seconds']:.0f} s): {tried}. ")

@@ -253,8 +253,8 @@ def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
                          f"{retrain['train_seconds']:.0f}" if retrain else "-", f"`{path.parent}`"])
         lines += ["## A new object without retraining (`object_gen --adapt`)\n",
                   "Each method trained once without the target, then the target's code fitted to its k + 1 "
-                  "training scenes with the networks frozen and, for SSD where a held-out training scene chose "
-                  "it, the parameters fine-tuned on them (the choice's seconds apart), beside retraining on the "
+                  "training scenes with the networks frozen or, for SSD where a held-out training scene chose "
+                  "it, with the networks fitted too (the choice's seconds apart), beside retraining on the "
                   "split (CD x 1e3).\n",
                   markdown_table(["method", "target", "k", "fitted", "adapted", "adaptation s", "choosing s",
                                   "retrained", "retraining s", "run"], rows)]

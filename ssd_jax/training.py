@@ -48,7 +48,8 @@ API (stable; every method builds on it):
                                                 to fit with the networks frozen (each method's adapt)
     fitted, losses = adam_scan(loss_fn, start, key, steps, learning_rate)
                                                 ``steps`` Adam steps on ``loss_fn(params, key)`` in one
-                                                ``lax.scan`` (jit the caller), a fresh key a step
+                                                ``lax.scan`` (jit the caller), a fresh key a step;
+                                                one rate, or a dict of rates keyed like ``start``
 
 Data parallelism (one process, or several joined by ``ssd_jax.distributed``):
 
@@ -202,11 +203,19 @@ def with_new_code_row(codes: jax.Array, object_id: int, trained_objects) -> jax.
 
 
 def adam_scan(loss_fn: Callable[[Any, jax.Array], jax.Array], start: Any, key: jax.Array, steps: int,
-              learning_rate: float) -> tuple[Any, jax.Array]:
+              learning_rate: float | dict[str, float]) -> tuple[Any, jax.Array]:
     """(fitted pytree, (steps,) losses): ``steps`` Adam steps from ``start`` on the scalar
     ``loss_fn(params, step_key)``, step k with the k-th of ``split(key, steps)``, as one
-    ``lax.scan``; traced inside the caller's jit."""
-    optimizer = optax.adam(learning_rate)
+    ``lax.scan``; traced inside the caller's jit. ``learning_rate`` is one rate, or (``start`` a
+    dict) one rate per key of ``start``."""
+    if isinstance(learning_rate, dict):
+        if set(learning_rate) != set(start):
+            raise ValueError(f"adam_scan: learning rates for {sorted(learning_rate)}, parameters "
+                             f"{sorted(start)}")
+        optimizer = optax.chain(optax.scale_by_adam(), optax.multi_transform(
+            {name: optax.scale(-rate) for name, rate in learning_rate.items()}, {name: name for name in start}))
+    else:
+        optimizer = optax.adam(learning_rate)
 
     def step(carry, step_key):
         params, state = carry

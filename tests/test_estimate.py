@@ -119,6 +119,29 @@ def test_adapt_fine_tunes_only_the_parts_it_names():
     assert unchanged("force") and not unchanged("hyper") and not unchanged("od")
 
 
+def test_adapt_fits_code_and_networks_in_one_loop():
+    model = plane_ssd(height_from="object code")
+    config = AdaptConfig(code_steps=0, finetune_steps=300, finetune_lr=1e-6, finetune_code_lr=1e-2)
+    adapted = adapt(model, plane_scene(1, None, 0.25), [plane_scene(1, 7, 0.25)], config)
+    assert float(adapted.params["alpha"][1, 0]) == pytest.approx(0.25, abs=0.01)  # the code at its own rate
+    moved = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), model.params["od"], adapted.params["od"])
+    # the networks at theirs: an Adam step moves a weight at most (1 - b1) / sqrt(1 - b2) = 3.2 rates
+    assert 0 < max(jax.tree_util.tree_leaves(moved)) < 300 * 1e-6 * 3.2
+    mesh = methods.get("ssd").render(adapted, 1, None, np.zeros(3))
+    np.testing.assert_allclose(mesh.vertices[:, 2], 0.25, atol=0.01)
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"finetune_code_lr": 0.0}, "finetune_code_lr"),
+    ({"finetune_steps": 5, "finetune_code_lr": 1e-2, "finetune_parts": ("hyper", "od")}, "must hold 'alpha'"),
+    ({"code_steps": 0}, "nothing fits"),
+    ({"code_steps": 0, "finetune_steps": 5, "finetune_parts": ("od",)}, "nothing fits"),
+])
+def test_adapt_config_refuses_a_fit_without_the_code_or_a_bad_code_rate(fields, message):
+    with pytest.raises(ValueError, match=message):
+        AdaptConfig(**fields)
+
+
 @pytest.mark.parametrize("parts", [(), ("alpha", "alpha"), ("alpha", "decoder"), ["alpha"]])
 def test_adapt_config_refuses_unknown_or_repeated_parts(parts):
     with pytest.raises(ValueError, match="finetune_parts"):
@@ -280,10 +303,11 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     plane = HandSetMethod(methods.get("ssd"), lambda: plane_ssd(height_from="object code"))
     monkeypatch.setattr(adaptation.methods, "get", lambda name: plane)
     # fewer and shorter candidates than the experiment's, of each kind: the code alone, every
-    # parameter, the force encoder frozen
+    # parameter, the force encoder frozen, the code and the networks at once
     monkeypatch.setattr(adaptation, "CANDIDATES", (
         AdaptConfig(), AdaptConfig(finetune_steps=20, finetune_lr=1e-5),
-        AdaptConfig(finetune_steps=20, finetune_lr=1e-4, finetune_parts=adaptation.NO_FORCE_ENCODER)))
+        AdaptConfig(finetune_steps=20, finetune_lr=1e-4, finetune_parts=adaptation.NO_FORCE_ENCODER),
+        AdaptConfig(code_steps=0, finetune_steps=300, finetune_lr=1e-6, finetune_code_lr=1e-2)))
     out = tmp_path / "k2"
     (document,) = object_gen.main(["--k", "2", "--target", "1", "--adapt", "--preset", "smoke", "--data", str(data),
                                    "--out", str(out), "--quiet"])
@@ -299,6 +323,7 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     target_deformed = {s.label for s in scenes if s.object_id == 1 and not s.is_nominal}
     assert validation["held_out"] in target_deformed - tested  # a training scene, never a test one
     assert len(validation["candidates"]) == len(adaptation.CANDIDATES)
+    assert all(candidate["seconds"] > 0 for candidate in validation["candidates"])
     best = min(validation["candidates"], key=lambda c: c["validation_cd"])
     assert document["adaptation"]["adapt_config"] == best["config"]
     assert document["adaptation"]["retraining"] is None  # no retrained run of the split in --out
@@ -308,8 +333,14 @@ def test_object_gen_adapt_fits_the_target_without_retraining(tmp_path, monkeypat
     chosen = document["adaptation"]["adapt_config"]
     parts = {("alpha", "force", "hyper", "od"): "",
              ("alpha", "hyper", "od"): " (every parameter but the force encoder)"}
-    fitted = (f"code, then {chosen['finetune_steps']} fine-tuning steps at {chosen['finetune_lr']:g}"
-              f"{parts[tuple(chosen['finetune_parts'])]}" if chosen["finetune_steps"] else "code only")
+    if not chosen["finetune_steps"]:
+        fitted = "code only"
+    elif chosen["finetune_code_lr"] is not None:
+        fitted = (f"code and networks, {chosen['finetune_steps']} joint steps at {chosen['finetune_lr']:g} "
+                  f"(code at {chosen['finetune_code_lr']:g})")
+    else:
+        fitted = (f"code, then {chosen['finetune_steps']} fine-tuning steps at {chosen['finetune_lr']:g}"
+                  f"{parts[tuple(chosen['finetune_parts'])]}")
     assert cells[4] == fitted and cells[5].startswith(f"{entry['cd_mean']:.4g}") and "not run" in row
 
 

@@ -121,3 +121,31 @@ def test_resuming_with_another_config_is_refused(tmp_path):
         progress=False,
     )
     assert fresh.steps == 5
+
+
+def numpy_adam(grad, start: np.ndarray, steps: int, rate: float, b1=0.9, b2=0.999, eps=1e-8) -> np.ndarray:
+    """Adam written out (Kingma & Ba, Algorithm 1) on ``grad(x)``, in float64."""
+    x, m, v = start.astype(np.float64), np.zeros_like(start, np.float64), np.zeros_like(start, np.float64)
+    for t in range(1, steps + 1):
+        g = grad(x)
+        m, v = b1 * m + (1 - b1) * g, b2 * v + (1 - b2) * g * g
+        x = x - rate * (m / (1 - b1**t)) / (np.sqrt(v / (1 - b2**t)) + eps)
+    return x
+
+
+def test_adam_scan_gives_each_part_its_own_rate():
+    targets = {"a": np.array([1.0, -2.0]), "b": np.array([3.0])}
+    loss = lambda params, key: sum(jnp.sum((params[k] - targets[k]) ** 2) for k in params)  # noqa: E731
+    start = {"a": jnp.zeros(2), "b": jnp.zeros(1)}
+    rates = {"a": 1e-1, "b": 1e-3}
+    fitted, losses = jax.jit(lambda s: training.adam_scan(loss, s, jax.random.PRNGKey(0), 30, rates))(start)
+    for name in rates:
+        expected = numpy_adam(lambda x, t=targets[name]: 2 * (x - t), np.zeros_like(targets[name]), 30, rates[name])
+        np.testing.assert_allclose(np.asarray(fitted[name]), expected, rtol=1e-4, atol=1e-6)
+    assert losses.shape == (30,) and float(losses[-1]) < float(losses[0])
+
+
+def test_adam_scan_refuses_rates_that_do_not_match_the_parameters():
+    with pytest.raises(ValueError, match="learning rates"):
+        training.adam_scan(lambda p, k: jnp.sum(p["a"] ** 2), {"a": jnp.zeros(2)}, jax.random.PRNGKey(0), 3,
+                           {"a": 1e-2, "b": 1e-2})

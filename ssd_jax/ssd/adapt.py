@@ -8,7 +8,9 @@ only that row is fitted by Adam on the SSD loss over its scenes (the nominal
 one and any deformed ones, every scene in every step, fresh point draws each
 step). ``AdaptConfig.finetune_steps`` optionally follows with steps on the
 parts named by ``finetune_parts`` (default every parameter: alpha, the force
-encoder, Psi and OD) over the same scenes, at a small rate. The nominal scene's contact
+encoder, Psi and OD) over the same scenes, at a small rate (alpha's own rate
+``finetune_code_lr`` where set: with ``code_steps`` 0, code and networks are
+fitted together in one loop, one compilation instead of two). The nominal scene's contact
 patch follows training's rule (``train.trivial_contacts``) at the trained
 patches' size. The adapted model renders the new object like any trained
 one; its ``train_seconds`` is the adaptation's wall time.
@@ -42,6 +44,7 @@ class AdaptConfig:
     finetune_steps: int = 0  # then Adam steps on the ``finetune_parts`` (0: none)
     finetune_lr: float = 1e-5  # their rate
     finetune_parts: tuple[str, ...] = ssd_model.PARTS  # the parameters they fit (``model.PARTS``)
+    finetune_code_lr: float | None = None  # alpha's rate in them (None: ``finetune_lr``)
     seed: int = 0  # the point draws
 
     def __post_init__(self):
@@ -50,11 +53,23 @@ class AdaptConfig:
                 raise ValueError(f"AdaptConfig.{name} must be an integer >= 0, got {getattr(self, name)!r}")
         if not (self.code_lr > 0 and self.finetune_lr > 0):
             raise ValueError("AdaptConfig: code_lr and finetune_lr must be > 0")
+        if self.finetune_code_lr is not None and not self.finetune_code_lr > 0:
+            raise ValueError(f"AdaptConfig.finetune_code_lr must be > 0 or None, got {self.finetune_code_lr!r}")
         parts = self.finetune_parts
         if (not isinstance(parts, tuple) or not parts or len(set(parts)) != len(parts)
                 or not set(parts) <= set(ssd_model.PARTS)):
             raise ValueError(f"AdaptConfig.finetune_parts must be distinct names of {ssd_model.PARTS}, "
                              f"got {parts!r}")
+        if self.finetune_code_lr is not None and "alpha" not in parts:
+            raise ValueError("AdaptConfig.finetune_code_lr is alpha's rate: finetune_parts must hold 'alpha'")
+        if not (self.code_steps or (self.finetune_steps and "alpha" in parts)):
+            raise ValueError("AdaptConfig: nothing fits the new object's code (code_steps 0 and no fine-tuning "
+                             "of 'alpha')")
+
+    def finetune_rates(self) -> tuple[float, ...]:
+        """The fine-tuning's learning rate of each of ``finetune_parts``, in their order."""
+        code_lr = self.finetune_lr if self.finetune_code_lr is None else self.finetune_code_lr
+        return tuple(code_lr if part == "alpha" else self.finetune_lr for part in self.finetune_parts)
 
 
 def adaptation_set(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[Scene]) -> Dataset:
@@ -72,9 +87,10 @@ def with_code_row(params: dict, object_id: int, trained_objects) -> dict:
 
 @functools.partial(jax.jit, static_argnames=("config", "steps", "learning_rate", "parts"))
 def _fit(params: dict, batch: dict, key: jax.Array, object_id: jax.Array, config: SSDConfig, steps: int,
-         learning_rate: float, parts: tuple[str, ...] | None) -> tuple[dict, jax.Array]:
+         learning_rate: float | tuple[float, ...], parts: tuple[str, ...] | None) -> tuple[dict, jax.Array]:
     """``steps`` Adam steps on the batch's SSD loss: on alpha[object_id] alone (``parts`` None), or on
-    the named parts of the parameters (``model.PARTS``), the others frozen."""
+    the named parts of the parameters (``model.PARTS``), the others frozen, each part at its own
+    ``learning_rate`` (one per part, in their order)."""
     def full(trainable):
         if parts is None:
             return {**params, "alpha": params["alpha"].at[object_id].set(trainable)}
@@ -83,8 +99,11 @@ def _fit(params: dict, batch: dict, key: jax.Array, object_id: jax.Array, config
     def loss(trainable, step_key):
         return batch_loss(config, full(trainable), batch, step_key)[0]
 
-    start = params["alpha"][object_id] if parts is None else {part: params[part] for part in parts}
-    trained, losses = training.adam_scan(loss, start, key, steps, learning_rate)
+    if parts is None:
+        start, rates = params["alpha"][object_id], learning_rate
+    else:
+        start, rates = {part: params[part] for part in parts}, dict(zip(parts, learning_rate, strict=True))
+    trained, losses = training.adam_scan(loss, start, key, steps, rates)
     return full(trained), losses
 
 
@@ -110,7 +129,7 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
                          config.code_lr, None)
     if config.finetune_steps:
         params, _ = _fit(params, batch, jax.random.fold_in(key, 1), jnp.int32(object_id), model.config,
-                         config.finetune_steps, config.finetune_lr, config.finetune_parts)
+                         config.finetune_steps, config.finetune_rates(), config.finetune_parts)
     jax.block_until_ready(params)
     return dataclasses.replace(
         model, params=params, num_params=ssd_model.count_params(params)["total"],
