@@ -13,7 +13,7 @@ training; the others in test). The paper's target is object 2;
 
 ``--adapt`` (``--method ssd`` or ``virdo``) does not retrain: the method trained
 once without the target learns the target's code from the split's training
-scenes of it (``experiments.adaptation``; SSD may then fine-tune), written to
+scenes of it (``experiments.adaptation``; SSD may fit its networks too), written to
 ``<stem>_adapt`` (SSD) or ``<stem>_adapt_virdo`` beside the retrained run it
 is compared with.
 
