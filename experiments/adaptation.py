@@ -56,8 +56,8 @@ CANDIDATES = (  # the adaptations the validation scene chooses among
     # The code and every network together in one loop (one compilation; the code at its own rate).
     # Against the code first and then fine-tuning (300 + 200 steps at 1e-4), on the held-out scenes of
     # k = 3 and 4: CD x 1e3 0.0802 and 0.0722 against 0.0900 and 0.0789, in 14.5 and 15.6 s
-    # against 22.5 and 25.7 s. At most 400 steps: a cold adaptation stays under 7 % of retraining
-    # (k = 4, 400 steps: 20.1 s against 309 s).
+    # against 22.5 and 25.7 s. At most 400 steps: an adaptation stays near 7 % of retraining's time
+    # (k = 4, 400 steps: 22.3 s in a fresh process, compiling included, against 309 s).
     *(AdaptConfig(code_steps=0, finetune_steps=steps, finetune_lr=rate, finetune_code_lr=JOINT_CODE_LR)
       for steps in (100, 200, 400) for rate in (1e-4, 3e-4)),
 )
