@@ -49,7 +49,7 @@ from ssd_jax.virdo.adapt import adapt as virdo_adapt
 
 NO_FORCE_ENCODER = ("alpha", "hyper", "od")  # fine-tuned parts with the force encoder frozen
 
-JOINT_CODE_LR = 1e-2  # the code's rate when it is fitted together with the networks (the code fit's own)
+JOINT_CODE_LR = AdaptConfig().code_lr  # the code's rate when fitted with the networks: the code fit's own
 
 CANDIDATES = (  # the adaptations the validation scene chooses among
     AdaptConfig(),
@@ -178,13 +178,13 @@ def schedule_text(config: dict) -> str:
     on PARTS at once, the code at LR and the networks at LR'."""
     code = f"{config['code_steps']} Adam steps at {config['code_lr']:g}" if config.get("code_steps") else ""
     if not config.get("finetune_steps"):
-        return code
-    if config.get("finetune_code_lr") is not None:
-        together = (f"{config['finetune_steps']} Adam steps on {parts_text(config)} at once, the code "
-                    f"at {config['finetune_code_lr']:g} and the networks at {config['finetune_lr']:g}")
-        return f"{code}, then {together}" if code else together
-    tuned = f"{config['finetune_steps']} on {parts_text(config)} at {config['finetune_lr']:g}"
-    return f"{code}, then {tuned}" if code else tuned
+        tuned = ""
+    elif config.get("finetune_code_lr") is not None:
+        tuned = (f"{config['finetune_steps']} Adam steps on {parts_text(config)} at once, the code "
+                 f"at {config['finetune_code_lr']:g} and the networks at {config['finetune_lr']:g}")
+    else:
+        tuned = f"{config['finetune_steps']} on {parts_text(config)} at {config['finetune_lr']:g}"
+    return ", then ".join(text for text in (code, tuned) if text)
 
 
 def validation_text(validation: dict | None, method: str = "ssd") -> str:
@@ -195,7 +195,7 @@ def validation_text(validation: dict | None, method: str = "ssd") -> str:
         return "No deformed training scene to validate on: the code alone. "
     tried = "; ".join(f"{steps_text(c['config'])}: "
                       + (f"{c['validation_cd']:.4f}" if c["validation_cd"] is not None else "failed")
-                      + (f" in {c['seconds']:.1f} s" if "seconds" in c else "")
+                      + f" in {c['seconds']:.1f} s"
                       for c in validation["candidates"])
     return (f"Chosen on the held-out training scene {validation['held_out']} (CD x 1e3, adapted to the other "
             f"training scenes; {validation['seconds']:.0f} s): {tried}. ")
