@@ -329,12 +329,28 @@ def test_report_of_one_dataset_leaves_other_datasets_out(oracle_results):
     assert "spheres.npz" not in page
 
 
+PAPER_TEX = Path(__file__).resolve().parents[3] / "shared" / "paper" / "shape-space-deformer.tex"
+PAPER_EXCERPT = Path(__file__).with_name("paper_tables.tex")  # its lines, verbatim
+
+
+def plain_tex(tex: str) -> str:
+    """LaTeX table text with bold, math and runs of whitespace removed, for substring checks."""
+    plain = re.sub(r"\\mathbf\{([^}]*)\}", r"\1", tex)
+    return re.sub(r"\s+", " ", plain.replace("$", ""))
+
+
 def test_paper_numbers_match_the_paper_text():
-    tex = Path(__file__).resolve().parents[3] / "shared" / "paper" / "shape-space-deformer.tex"
-    if not tex.is_file():
-        pytest.skip("the paper's source is not beside the checkout")
-    plain = re.sub(r"\\mathbf\{([^}]*)\}", r"\1", tex.read_text())
-    plain = re.sub(r"\s+", " ", plain.replace("$", ""))
+    """paper_numbers against the paper's source where it lies beside the checkout, else against
+    the committed excerpt; where the paper is there, every excerpt line must be in it."""
+    excerpt = PAPER_EXCERPT.read_text()
+    if PAPER_TEX.is_file():
+        tex = PAPER_TEX.read_text()
+        for line in excerpt.splitlines():
+            if line.strip() and not line.startswith("%"):
+                assert line in tex, f"excerpt line not in the paper: {line!r}"
+    else:
+        tex = excerpt
+    plain = plain_tex(tex)
     cells = [paper_numbers.TABLE_I[m][g] for m in ("virdo", "ssd") for g in ("nominal", "deformed")]
     cells += [paper_numbers.TABLE_II[m][s] for m in ("virdo", "ssd")
               for s in paper_numbers.TABLE_II_SPLITS]
