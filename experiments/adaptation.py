@@ -158,8 +158,8 @@ def steps_text(config: dict) -> str:
     'N joint steps at LR (code at LR)' where the code is fitted in the same loop at its own rate."""
     if not config.get("finetune_steps"):
         return "0 fine-tuning steps"
-    joint = config.get("finetune_code_lr") is not None
-    notes = [] if parts_text(config) == "every parameter" else [parts_text(config)]
+    joint, parts = config.get("finetune_code_lr") is not None, parts_text(config)
+    notes = [] if parts == "every parameter" else [parts]
     notes += [f"code at {config['finetune_code_lr']:g}"] if joint else []
     return (f"{config['finetune_steps']} {'joint' if joint else 'fine-tuning'} steps at {config['finetune_lr']:g}"
             + (f" ({', '.join(notes)})" if notes else ""))
