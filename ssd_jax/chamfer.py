@@ -261,3 +261,10 @@ def chamfer_from_distances(forward: np.ndarray, backward: np.ndarray) -> float:
 def chamfer_distance_kdtree(a: np.ndarray, b: np.ndarray) -> float:
     """``chamfer_distance(a, b)`` for (n, 3) and (m, 3) host arrays, by k-d tree search in float64."""
     return chamfer_from_distances(*nearest_distances_kdtree(a, b))
+
+
+def one_way_kdtree(a: np.ndarray, b: np.ndarray) -> float:
+    """``one_way(a, b)`` for (n, 3) and (m, 3) host arrays: the mean over a of the squared distance to
+    the nearest point of b, by k-d tree in float64."""
+    distances, _ = cKDTree(np.asarray(b, np.float64)).query(np.asarray(a, np.float64))
+    return float(np.mean(distances**2))

@@ -31,6 +31,7 @@ from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as ssd_configs
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
+from ssd_jax.ssd.memory import SceneMemory
 from ssd_jax.virdo.adapt import adapt as virdo_adapt
 from tests.helpers import make_forces, make_sphere_scene, plane_points, plane_scene
 from tests.virdo.test_adapt import plane_virdo
@@ -95,6 +96,75 @@ def test_ssd_candidate_search_keeps_the_best_fitting_patch():
     many = ssd_estimate.estimate(model, 0, np.zeros(3), observed, ssd_estimate.EstimateConfig(candidates=32))
     residual = lambda mesh: np.mean((mesh.vertices[:, 2] - 0.05) ** 2)  # noqa: E731
     assert residual(many) <= residual(one)  # the nominal patch is one of the 32 candidates
+
+
+def plane_heights(model: TrainedModel, patches: np.ndarray) -> np.ndarray:
+    """(K,) the plane heights h = c_0 that ``plane_ssd``'s field gives K contact patches (K, P, 3)."""
+    return np.asarray(ssd_estimate.contact_codes(model.params, jnp.asarray(patches, jnp.float32)))[:, 0]
+
+
+def plane_memory(model: TrainedModel, contacts: list[np.ndarray], heights: list[float]) -> SceneMemory:
+    """A memory of object 0's planes: scene i is the plane z = heights[i] (its kept points a grid of
+    [-0.4, 0.4]^2), deformed by contacts[i] (P, 3) under the force (1, 0, 0)."""
+    grid = np.stack(np.meshgrid(np.linspace(-0.4, 0.4, 40), np.linspace(-0.4, 0.4, 40)), -1).reshape(-1, 2)
+    surface = np.stack([np.column_stack([grid, np.full(len(grid), h)]) for h in heights]).astype(np.float32)
+    count = len(contacts)
+    return SceneMemory(object_id=np.zeros(count, np.int64), deform_id=np.arange(count, dtype=np.int64),
+                       surface=surface, normals=np.tile(np.float32([0, 0, 1]), (count, len(grid), 1)),
+                       contact=np.stack(contacts).astype(np.float32), contact_mask=np.ones((count, len(contacts[0])), bool),
+                       force=np.tile(np.float32([1, 0, 0]), (count, 1)))
+
+
+def with_memory(model: TrainedModel, memory: SceneMemory) -> TrainedModel:
+    return dataclasses.replace(model, extras={**model.extras, "scene_memory": memory})
+
+
+def anchored_plane_case() -> tuple[TrainedModel, float, float]:
+    """``plane_ssd`` with a memory of one plane at the height its own contact gives; (model, the anchor's
+    height, the nominal patch's height), the two far apart."""
+    model = plane_ssd()
+    contact = np.random.default_rng(5).uniform(-0.3, 0.3, (12, 3)).astype(np.float32)
+    anchor_height, nominal_height = plane_heights(model, np.stack([contact, model.extras["trivial_contacts"][0]]))
+    assert abs(anchor_height - nominal_height) > 0.05 and max(abs(anchor_height), abs(nominal_height)) < 1.5
+    return with_memory(model, plane_memory(model, [contact], [anchor_height])), anchor_height, nominal_height
+
+
+def test_anchored_estimate_moves_the_anchor_to_the_closest_points_of_the_observed_plane():
+    model, _, nominal_height = anchored_plane_case()
+    anchor = model.extras["scene_memory"].surface[0]
+    answer = ssd_estimate.estimate(model, 0, np.array([1.0, 0.0, 0.0]), plane_points(nominal_height),
+                                   ssd_estimate.EstimateConfig(candidates=1))  # the nominal patch alone
+    assert isinstance(answer, methods.SurfacePoints)
+    np.testing.assert_allclose(answer.points[:, 2], nominal_height, atol=1e-5)  # on the observed plane
+    np.testing.assert_allclose(answer.points[:, :2], anchor[:, :2], atol=1e-6)  # each point's closest one
+
+
+def test_anchored_estimate_under_a_heavy_move_weight_keeps_the_anchor():
+    model, anchor_height, nominal_height = anchored_plane_case()
+    config = ssd_estimate.EstimateConfig(candidates=1, deformation_weight=1e6)
+    answer = ssd_estimate.estimate(model, 0, np.array([1.0, 0.0, 0.0]), plane_points(nominal_height), config)
+    np.testing.assert_allclose(answer.points, model.extras["scene_memory"].surface[0], atol=1e-5)
+
+
+def test_anchored_estimate_starts_from_the_scene_the_observations_lie_on():
+    model = plane_ssd()
+    contacts = [np.random.default_rng(seed).uniform(-0.3, 0.3, (12, 3)).astype(np.float32) for seed in (1, 2, 3)]
+    heights = [-0.3, 0.0, 0.3]  # the planes need not be where their contacts' codes put them
+    model = with_memory(model, plane_memory(model, contacts, heights))
+    config = ssd_estimate.EstimateConfig(deformation_weight=1e6)  # no move: the anchor itself answers
+    for height in heights:
+        answer = ssd_estimate.estimate(model, 0, np.array([1.0, 0.0, 0.0]), plane_points(height), config)
+        np.testing.assert_allclose(answer.points[:, 2], height, atol=1e-5)
+
+
+def test_template_estimate_where_the_memory_has_no_scene_of_the_object():
+    model, anchor_height, _ = anchored_plane_case()
+    memory = model.extras["scene_memory"]
+    other_object = dataclasses.replace(memory, object_id=np.ones_like(memory.object_id))
+    for case in (with_memory(model, other_object), model):
+        config = ssd_estimate.EstimateConfig(candidates=1, anchored=case is not model)
+        answer = ssd_estimate.estimate(case, 0, np.zeros(3), plane_points(0.1), config)
+        assert isinstance(answer, trimesh.Trimesh) and answer.is_watertight
 
 
 def test_adapt_fits_the_code_of_a_new_object_with_the_networks_frozen():

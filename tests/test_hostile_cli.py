@@ -285,14 +285,37 @@ def observed_ply(trained, path: Path) -> tuple[Path, np.ndarray]:
     return path, scene.force
 
 
-def test_estimate_writes_a_watertight_mesh_from_observed_points(trained, tmp_path, capsys):
+def test_estimate_writes_the_moved_anchor_from_observed_points(trained, tmp_path, capsys):
     points, force = observed_ply(trained, tmp_path / "seen.ply")
     out = tmp_path / "estimate.ply"
     cli.main(["estimate", "--run", str(trained.run), "--object", "3", "--force", *map(str, force),
               "--points", str(points), "--out", str(out)])
+    cloud = trimesh.load(out, process=False)
+    assert isinstance(cloud, trimesh.PointCloud) and len(cloud.vertices) == scoring.EVAL_SURFACE_POINTS
+    assert np.all(np.isfinite(cloud.vertices))
+    captured = capsys.readouterr()
+    assert "surface points (a point cloud)" in captured.out and "warning" not in captured.err
+
+
+def test_estimate_of_a_run_without_a_scene_memory_writes_a_watertight_mesh(trained, run_copy, tmp_path):
+    (run_copy / "scene_memory.npz").unlink()
+    points, force = observed_ply(trained, tmp_path / "seen.ply")
+    out = tmp_path / "estimate.ply"
+    cli.main(["estimate", "--run", str(run_copy), "--object", "3", "--force", *map(str, force),
+              "--points", str(points), "--out", str(out)])
     mesh = trimesh.load(out, force="mesh", process=False)
     assert mesh.is_watertight and np.all(np.isfinite(mesh.vertices))
-    assert "warning" not in capsys.readouterr().err
+
+
+def test_estimate_refuses_a_damaged_scene_memory_and_keeps_the_previous_ply(trained, run_copy, previous_ply,
+                                                                             tmp_path, capsys):
+    path, before = previous_ply
+    (run_copy / "scene_memory.npz").write_bytes(b"not an npz")
+    points, force = observed_ply(trained, tmp_path / "seen.ply")
+    code, _ = refusal(capsys, ["estimate", "--run", str(run_copy), "--object", "3", "--force", *map(str, force),
+                               "--points", str(points), "--out", str(path)])
+    assert "scene_memory.npz: not a readable scene memory" in str(code)
+    assert path.read_bytes() == before
 
 
 @pytest.mark.parametrize("cloud, message", [

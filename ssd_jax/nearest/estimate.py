@@ -13,19 +13,13 @@ observations (seed 0) enters the fit, which bounds its time.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from ssd_jax.chamfer import one_way_kdtree
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints, TrainedModel
 from ssd_jax.nearest.train import Library
 from ssd_jax.data.partial import checked_observation
 
 OBSERVED_POINTS = 2048  # observations drawn (with replacement) into the fit
-
-
-def one_way_chamfer(observed: np.ndarray, surface: np.ndarray) -> float:
-    """Mean over the (N, 3) observations of the squared distance to the nearest point of ``surface`` (M, 3)."""
-    distances, _ = cKDTree(surface).query(observed)
-    return float(np.mean(distances**2))
 
 
 def estimate(model: TrainedModel, object_id: int, force, observed) -> SurfacePoints | ReconstructionFailure:
@@ -36,5 +30,5 @@ def estimate(model: TrainedModel, object_id: int, force, observed) -> SurfacePoi
     if len(rows) == 0:
         return ReconstructionFailure(object_id, None, f"object {object_id} has no training scene")
     observed = np.asarray(observed, np.float64)[np.random.default_rng(0).integers(0, len(observed), OBSERVED_POINTS)]
-    best = min(rows, key=lambda row: one_way_chamfer(observed, library.surface[row]))
+    best = min(rows, key=lambda row: one_way_kdtree(observed, library.surface[row]))
     return SurfacePoints(library.surface[best], library.normals[best])

@@ -19,10 +19,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ssd_jax import training
-from ssd_jax.data import DataError, Dataset, Scene
+from ssd_jax.data import DataError, Dataset
+from ssd_jax.data.kept_surface import kept_surface
 from ssd_jax.io import write_atomically, write_json
 from ssd_jax.methods import TrainedModel
 from ssd_jax.nearest.config import NearestConfig
@@ -48,17 +48,6 @@ class Library:
     surface: np.ndarray
     normals: np.ndarray
     standardiser: Standardiser
-
-
-def kept_surface(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` points of the scene's surface cloud (drawn by ``seed``) and their normals,
-    each the normal of its nearest on-surface query point."""
-    rng = np.random.default_rng([seed, scene.object_id, 0 if scene.deform_id is None else scene.deform_id + 1])
-    rows = rng.choice(len(scene.surface), count, replace=len(scene.surface) < count)
-    points = scene.surface[rows]
-    on = scene.on_surface
-    _, nearest = cKDTree(scene.points[on]).query(points)
-    return points.astype(np.float32), scene.normals[on][nearest].astype(np.float32)
 
 
 def build_library(train: Dataset, config: NearestConfig) -> Library:

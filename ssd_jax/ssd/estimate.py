@@ -6,26 +6,51 @@ PointNet's pooled output), which enters the force MLP together with the
 measured force f: z = F_force([c, f]). Searching c rather than z keeps the
 measured force in the code exactly as training put it there, and the space
 is 4-d rather than 12-d (VIRDO's inference fits its contact feature too).
+The candidates, scored in one jitted and batched call, are the codes of
+``candidates`` contact patches: the object's nominal patch and patches of as
+many points around random centres on its nominal surface (the rendered
+template at zero force), so that every candidate is the code of a real
+contact set.
 
-The loss is that observed points lie on the surface, so they are fixed
-points of the closest-point field: mean ||OD(p; alpha, z)||^2 over the
-observations (a fixed draw of ``observed_points`` of them). The search, one
-jitted and batched call:
+Anchored (the default, where the run has a scene memory with a scene of the
+object: ``ssd_jax.ssd.memory``). The answer starts from a training scene of
+the object, the anchor A with its own code z_A: of the scenes whose kept
+surface fits the observations (one-way Chamfer, the ``nearest`` lookup's
+rule) within ``anchor_fit_tolerance`` of the best fit, the one whose force is
+nearest the measured one (with a quarter of a thin part seen, scenes bent
+either way fit it alike). Each of its points x moves by SSD's predicted
+change of shape:
 
-1. candidates: the codes of ``candidates`` contact patches, the object's
-   nominal patch and patches of as many points around random centres on its
-   nominal surface (the rendered template at zero force), so that every
-   candidate is the code of a real contact set;
-2. the candidate of lowest loss wins; optionally the ``refine_top`` best are
-   refined by ``refine_iterations`` Adam steps on c and the lowest loss wins;
-3. the template is displaced under the winner: the mesh.
+    x' = x + OD(x; alpha, z) - OD(x; alpha, z_A)
 
-The defaults were chosen on training scenes of the ``random`` split, at
-camera and occluded visibility (docs/results/state_estimation.md): the
-gradient refinement lowered the loss but not the Chamfer distance (with a
-quarter of the surface seen it overfits the seen part), so it is off.
+(the closest point under the new code, less SSD's own residual at the
+anchor's shape, which the difference cancels). The code z is the candidate
+of lowest
 
-    mesh = estimate(model, object_id, force, observed)     # or a ReconstructionFailure
+    mean_o min_x' ||o - x'||^2  +  deformation_weight * (10,000 / N) * mean ||x' - x||^2
+
+over a fixed draw of the observations o and of ``anchor_points`` anchor
+points (N: the number of observations, so that the fewer are seen the more
+the move is held back, as a sum over observations against one prior term
+would). Besides the patches, the anchor's own contact code under the
+measured force and z_A itself (no move: the lookup's answer) are candidates.
+The answer is the anchor's moved points with its normals (``SurfacePoints``).
+
+Template only (a run without a memory, an object it has no scene of, or
+``anchored=False``): the loss is that observed points lie on the surface, so
+they are fixed points of the closest-point field, mean ||OD(p; alpha, z)||^2
+over the observations; the candidate of lowest loss wins (optionally the
+``refine_top`` best are refined by ``refine_iterations`` Adam steps on c),
+and the template displaced under it is the answer, a watertight mesh.
+
+The settings were chosen on training scenes of the ``random`` split
+(docs/results/state_estimation.md): the anchored estimate's tolerance and
+weight on 24 training scenes, each anchored on the others; the template search's on
+camera and occluded visibility, where the gradient refinement lowered the
+loss but not the Chamfer distance (with a quarter of the surface seen it
+overfits the seen part), so it is off.
+
+    answer = estimate(model, object_id, force, observed)   # SurfacePoints, a mesh or a ReconstructionFailure
 """
 
 from __future__ import annotations
@@ -40,10 +65,11 @@ import optax
 import trimesh
 from scipy.spatial import cKDTree
 
-from ssd_jax import layers
+from ssd_jax import chamfer, layers
 from ssd_jax.data.partial import checked_observation
-from ssd_jax.methods import ReconstructionFailure, TrainedModel
+from ssd_jax.methods import ReconstructionFailure, SurfacePoints, TrainedModel
 from ssd_jax.ssd import model as ssd_model
+from ssd_jax.ssd.memory import SceneMemory
 from ssd_jax.ssd.reconstruct import nominal_contact, subsample_contact, template_of, to_mesh
 
 
@@ -56,10 +82,15 @@ class EstimateConfig:
     refine_top: int = 4  # candidates refined together
     learning_rate: float = 1e-2  # Adam's rate of the refinement
     observed_points: int = 256  # observations drawn (with replacement) into the loss
-    seed: int = 0  # the patch centres' and the observations' draws
+    anchored: bool = True  # start from the best-fitting scene of the run's memory, where it has one
+    anchor_points: int = 2000  # the anchor's points in the anchored criterion
+    anchor_observed_points: int = 2048  # observations drawn to pick the anchor (the lookup's count)
+    anchor_fit_tolerance: float = 0.05  # anchors fitting within this (relative) of the best: nearest force wins
+    deformation_weight: float = 0.003  # the anchored criterion's weight on the move, per 10,000 observations
+    seed: int = 0  # the patch centres', the observations' and the anchor points' draws
 
     def __post_init__(self):
-        for name in ("candidates", "refine_top", "observed_points"):
+        for name in ("candidates", "refine_top", "observed_points", "anchor_points", "anchor_observed_points"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"EstimateConfig.{name} must be a positive integer, got {value!r}")
@@ -67,6 +98,13 @@ class EstimateConfig:
             raise ValueError(f"EstimateConfig.refine_iterations must be >= 0, got {self.refine_iterations!r}")
         if not self.learning_rate > 0:
             raise ValueError(f"EstimateConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+        if not self.anchor_fit_tolerance >= 0:
+            raise ValueError(f"EstimateConfig.anchor_fit_tolerance must be >= 0, got {self.anchor_fit_tolerance!r}")
+        if not self.deformation_weight >= 0:
+            raise ValueError(f"EstimateConfig.deformation_weight must be >= 0, got {self.deformation_weight!r}")
+
+
+PRIOR_OBSERVATIONS = 10_000  # the observation count at which the move's weight is deformation_weight
 
 
 def force_code_from_contact_code(params: dict, codes: jax.Array, force: jax.Array) -> jax.Array:
@@ -126,6 +164,38 @@ def render_code(params: dict, template_vertices: jax.Array, object_id: jax.Array
     return template_vertices + ssd_model.displace(params, object_id, z, template_vertices)
 
 
+@jax.jit
+def anchor_codes(params: dict, contact: jax.Array, contact_mask: jax.Array,
+                 force: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(z_A (force_code_size,), contact code (c,)) of the anchor's padded contact set (C, 3) with its
+    mask (C,) and its own force (3,)."""
+    return layers.force_encoder(params["force"], contact, contact_mask, force)
+
+
+def move_anchor(params: dict, object_id: jax.Array, codes: jax.Array, anchor_code: jax.Array,
+                points: jax.Array) -> jax.Array:
+    """(R, P, 3) the anchor's points (P, 3) moved by SSD's change of shape from the anchor's force code
+    (force_code_size,) to each of R codes (R, force_code_size): x + OD(x; z_r) - OD(x; z_A)."""
+    residual = ssd_model.displace(params, object_id, anchor_code, points)
+    ids = jnp.full((codes.shape[0],), object_id, jnp.int32)
+    moved = ssd_model.displace(params, ids, codes, jnp.broadcast_to(points, (codes.shape[0], *points.shape)))
+    return points + moved - residual
+
+
+@jax.jit
+def anchored_criteria(params: dict, object_id: jax.Array, codes: jax.Array, anchor_code: jax.Array,
+                      anchor_points: jax.Array, observed: jax.Array, move_weight: jax.Array) -> jax.Array:
+    """(R,) the anchored criterion of R force codes (R, force_code_size): the one-way Chamfer from the
+    observations (M, 3) to the moved anchor points (P, 3), plus ``move_weight`` times their mean
+    squared move."""
+    moved = move_anchor(params, object_id, codes, anchor_code, anchor_points)
+    fit = jax.vmap(lambda cloud: chamfer.one_way(observed, cloud))(moved)
+    return fit + move_weight * jnp.mean(jnp.sum((moved - anchor_points) ** 2, axis=-1), axis=1)
+
+
+_jitted_move_anchor = jax.jit(move_anchor)
+
+
 def candidate_patches(nominal_patch: np.ndarray, surface: np.ndarray, count: int, seed: int) -> np.ndarray:
     """(count, P, 3): the nominal patch (P, 3), then the P points of ``surface`` nearest random centres."""
     rng = np.random.default_rng(seed)
@@ -135,9 +205,11 @@ def candidate_patches(nominal_patch: np.ndarray, surface: np.ndarray, count: int
     return np.concatenate([nominal_patch[None], surface[index]]).astype(np.float32)
 
 
-def estimate(model: TrainedModel, object_id: int, force, observed,
-             config: EstimateConfig = EstimateConfig()) -> trimesh.Trimesh | ReconstructionFailure:
-    """The whole shape of ``object_id`` under the measured ``force`` (3,) from ``observed`` (N, 3) points.
+def estimate(model: TrainedModel, object_id: int, force, observed, config: EstimateConfig = EstimateConfig()
+             ) -> SurfacePoints | trimesh.Trimesh | ReconstructionFailure:
+    """The whole shape of ``object_id`` under the measured ``force`` (3,) from ``observed`` (N, 3) points:
+    the moved anchor's points where the run's memory has a scene of the object (and
+    ``config.anchored``), else the displaced template.
 
     Raises ValueError for a malformed force or cloud; an object without a
     trained code or nominal patch, or a non-finite result, is a ReconstructionFailure.
@@ -155,10 +227,18 @@ def estimate(model: TrainedModel, object_id: int, force, observed,
     nominal_code = _jitted_contact_codes(params, jnp.asarray(nominal_patch[None]))[0]
     nominal_surface = np.asarray(render_code(  # the nominal shape, as ``render`` draws it: zero force
         params, template_vertices, jnp.int32(object_id), jnp.zeros(3, jnp.float32), nominal_code))
-    patches = candidate_patches(nominal_patch, nominal_surface, config.candidates, config.seed)
+    patches = jnp.asarray(candidate_patches(nominal_patch, nominal_surface, config.candidates, config.seed))
     draw = np.random.default_rng(config.seed).integers(0, len(observed), config.observed_points)
     observed_draw, force_j, object_j = jnp.asarray(observed[draw]), jnp.asarray(force), jnp.int32(object_id)
-    losses, codes = candidate_losses(params, object_j, force_j, observed_draw, jnp.asarray(patches))
+    memory: SceneMemory | None = model.extras.get("scene_memory")
+    if config.anchored and memory is not None:
+        pick_draw = observed[np.random.default_rng(config.seed).integers(0, len(observed),
+                                                                         config.anchor_observed_points)]
+        anchor = memory.best_fitting_row(object_id, pick_draw, force, config.anchor_fit_tolerance)
+        if anchor is not None:
+            return anchored_answer(params, memory, anchor, object_j, force_j, observed_draw, len(observed),
+                                   _jitted_contact_codes(params, patches), config)
+    losses, codes = candidate_losses(params, object_j, force_j, observed_draw, patches)
     order = np.argsort(np.where(np.isfinite(losses), np.asarray(losses), np.inf))
     if config.refine_iterations:
         codes, losses = refine_codes(params, object_j, force_j, observed_draw, codes[order[:config.refine_top]],
@@ -168,3 +248,26 @@ def estimate(model: TrainedModel, object_id: int, force, observed,
     if not np.all(np.isfinite(vertices)):
         return ReconstructionFailure(object_id, None, "non-finite vertices")
     return to_mesh(vertices, template)
+
+
+def anchored_answer(params: dict, memory: SceneMemory, anchor: int, object_id: jax.Array, force: jax.Array,
+                    observed_draw: jax.Array, num_observed: int, patch_codes: jax.Array,
+                    config: EstimateConfig) -> SurfacePoints | ReconstructionFailure:
+    """The anchor's points moved under the candidate force code of lowest anchored criterion (the
+    module docstring); ``patch_codes`` (K, c) are the candidate patches' contact codes."""
+    anchor_z, anchor_contact_code = anchor_codes(params, jnp.asarray(memory.contact[anchor]),
+                                                 jnp.asarray(memory.contact_mask[anchor]),
+                                                 jnp.asarray(memory.force[anchor]))
+    contact_codes_tried = jnp.concatenate([patch_codes, anchor_contact_code[None]])
+    codes = jnp.concatenate([force_code_from_contact_code(params, contact_codes_tried, force), anchor_z[None]])
+    surface = jnp.asarray(memory.surface[anchor])
+    subset = np.random.default_rng(config.seed).choice(len(surface), min(config.anchor_points, len(surface)),
+                                                        replace=False)
+    move_weight = jnp.float32(config.deformation_weight * PRIOR_OBSERVATIONS / num_observed)
+    criteria = np.asarray(anchored_criteria(params, object_id, codes, anchor_z, surface[subset], observed_draw,
+                                            move_weight))
+    best = int(np.argmin(np.where(np.isfinite(criteria), criteria, np.inf)))
+    points = np.asarray(_jitted_move_anchor(params, object_id, codes[best][None], anchor_z, surface)[0])
+    if not np.all(np.isfinite(points)):
+        return ReconstructionFailure(int(object_id), None, "non-finite moved anchor points")
+    return SurfacePoints(points, memory.normals[anchor])

@@ -3,11 +3,13 @@
 A run directory holds (besides ``ssd_jax.training``'s ``config.json``,
 ``checkpoints/`` and ``log.jsonl``) ``trivial_contacts.npz``: the contact patch
 of each object's nominal scene (the trivial deformation, zero force at a random
-contact location: the paper, Sec. V-B), needed again to render nominal shapes.
+contact location: the paper, Sec. V-B), needed again to render nominal shapes;
+and ``scene_memory.npz``, the training scenes' kept surfaces with their contacts
+and forces (``ssd_jax.ssd.memory``), which the anchored state estimate starts from.
 
     run = train_ssd(dataset, run_dir, config)           # resumes a run found there
     run = train_ssd(dataset, run_dir, config, devices=4)  # data-parallel on 4 local devices
-    run = load_run(run_dir)                             # params + config + patches
+    run = load_run(run_dir)                             # params + config + patches + memory
 
 Data parallelism (``ssd_jax.training``'s mesh). On one device nothing
 changes. On several, each step's ``batch_size`` scenes are split among the
@@ -54,6 +56,7 @@ from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import loss as ssd_loss
 from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig, from_dict
+from ssd_jax.ssd.memory import SceneMemory, build_memory, load_memory, save_memory
 from ssd_jax.ssd.reconstruct import contact_points, template_of
 
 TRIVIAL_CONTACTS_FILE = "trivial_contacts.npz"
@@ -69,6 +72,7 @@ class Run:
     num_objects: int
     object_ids: tuple[int, ...]  # objects of the training set: the codes that were trained
     trivial_contacts: dict[int, np.ndarray]  # object id -> (K, 3) nominal contact patch
+    scene_memory: SceneMemory | None  # the training scenes (None: a run written before the memory)
     train_seconds: float
     steps: int
     epochs: float
@@ -335,8 +339,10 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     step_fn = train_step(config, num_steps, mesh)
     state = training.put_replicated(state, mesh)
     batches = step_batches(dataset, patches, config, pool, mesh, progress)
+    memory = build_memory(dataset, patches, config)
     if training.is_primary_process():
         save_trivial_contacts(patches, run_dir)
+        save_memory(memory, run_dir)
     result = training.run_training(
         state, step_fn, batches, num_steps, run_dir, record,
         steps_per_epoch=steps_per_epoch, checkpoint_every=config.checkpoint_every,
@@ -344,7 +350,8 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     )
     return Run(
         params=training.to_local(result.state.params), config=config, num_objects=num_objects,
-        object_ids=dataset.object_ids, trivial_contacts=patches, train_seconds=result.train_seconds, steps=result.steps,
+        object_ids=dataset.object_ids, trivial_contacts=patches, scene_memory=memory,
+        train_seconds=result.train_seconds, steps=result.steps,
         epochs=result.epochs, run_dir=run_dir,
     )
 
@@ -421,7 +428,8 @@ def _read_record(run_dir: Path) -> tuple[SSDConfig, int, tuple[int, ...], int]:
 
 
 def load_run(run_dir: str | Path) -> Run:
-    """The newest readable checkpoint of an SSD run, with its config and nominal contact patches.
+    """The newest readable checkpoint of an SSD run, with its config, nominal contact patches and
+    scene memory.
 
     The restore's template is abstract (shapes and dtypes from
     ``jax.eval_shape``): no parameters are initialised only to be replaced.
@@ -438,7 +446,7 @@ def load_run(run_dir: str | Path) -> Run:
     epochs = int(state.step) / steps_per_epoch
     return Run(
         params=state.params, config=config, num_objects=num_objects,
-        object_ids=object_ids, trivial_contacts=patches,
+        object_ids=object_ids, trivial_contacts=patches, scene_memory=load_memory(run_dir),
         train_seconds=train_seconds, steps=int(state.step), epochs=epochs, run_dir=run_dir,
     )
 
@@ -453,5 +461,6 @@ def trained_model(run: Run) -> TrainedModel:
         train_seconds=run.train_seconds,
         epochs=int(round(run.epochs)),
         out_dir=str(run.run_dir),
-        extras={"trivial_contacts": run.trivial_contacts, "trained_objects": frozenset(run.object_ids)},
+        extras={"trivial_contacts": run.trivial_contacts, "trained_objects": frozenset(run.object_ids),
+                "scene_memory": run.scene_memory},
     )
