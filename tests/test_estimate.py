@@ -111,7 +111,8 @@ def plane_memory(model: TrainedModel, contacts: list[np.ndarray], heights: list[
     count = len(contacts)
     return SceneMemory(object_id=np.zeros(count, np.int64), deform_id=np.arange(count, dtype=np.int64),
                        surface=surface, normals=np.tile(np.float32([0, 0, 1]), (count, len(grid), 1)),
-                       contact=np.stack(contacts).astype(np.float32), contact_mask=np.ones((count, len(contacts[0])), bool),
+                       contact=np.stack(contacts).astype(np.float32),
+                       contact_mask=np.ones((count, len(contacts[0])), bool),
                        force=np.tile(np.float32([1, 0, 0]), (count, 1)))
 
 

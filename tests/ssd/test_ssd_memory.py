@@ -35,7 +35,8 @@ def test_memory_keeps_each_scene_as_the_lookup_keeps_it(dataset_and_memory):
     np.testing.assert_array_equal(memory.surface, library.surface)
     np.testing.assert_array_equal(memory.normals, library.normals)
     for row, scene in enumerate(dataset):
-        assert (memory.object_id[row], memory.deform_id[row]) == (scene.object_id, NOMINAL if scene.is_nominal else scene.deform_id)
+        deform_id = NOMINAL if scene.is_nominal else scene.deform_id
+        assert (memory.object_id[row], memory.deform_id[row]) == (scene.object_id, deform_id)
         distances = np.min(np.linalg.norm(memory.surface[row][:, None] - scene.surface[None], axis=-1), axis=1)
         assert np.all(distances == 0)  # every kept point is one of the scene's own
         np.testing.assert_array_equal(memory.force[row], scene.force)
