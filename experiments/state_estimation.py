@@ -73,7 +73,7 @@ def observations(scenes: Sequence[Scene], level: str, seed: int, noise: float) -
 
 def timed_estimates(module, model, scenes: Sequence[Scene], observed: Sequence[np.ndarray],
                     progress: bool, label: str) -> tuple[list, list[float]]:
-    """(one estimate per scene, seconds per estimate, mesh included); the first call compiles, so
+    """(one estimate per scene, seconds per estimate, the mesh or point answer included); the first call compiles, so
     it runs once untimed before the clock starts."""
     if scenes:
         module.estimate(model, scenes[0].object_id, scenes[0].force, observed[0])
@@ -197,7 +197,8 @@ def render_table(document: dict) -> str:
     header = ["method", *[f"{level} visibility" for level in levels]]
     return (f"# State estimation on the {document['split']} split: the whole shape from a partial cloud\n\n"
             f"CD x 1e3 against the whole ground-truth surface (mean ± std over {document['num_test_scenes']} "
-            "test scenes), and the median seconds per estimate (mesh included). Contacts unknown; "
+            "test scenes), and the median seconds per estimate (the mesh or point answer included). "
+            "Contacts unknown; "
             f"observation seed {document['seed']}, noise std {document['noise_std']}.\n\n"
             + markdown_table(header, rows) + "\n")
 
