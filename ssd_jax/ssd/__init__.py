@@ -5,13 +5,14 @@
     model = load(out_dir)                                 # a trained run, without its data
     meshes = reconstruct(model, test.scenes)              # one watertight mesh per scene
     mesh = render(model, object_id, contact, force)
-    mesh = estimate(model, object_id, force, observed)   # contact unknown: from observed points
+    answer = estimate(model, object_id, force, observed)  # contact unknown: from observed points
     model = adapt(model, nominal_scene, deformed_scenes)  # a new object, the networks frozen
 
 Modules: ``config`` (SSDConfig and presets), ``model`` (the networks),
 ``loss`` (the objective), ``train`` (the run on disk), ``reconstruct`` (the
-template and its rendering), ``estimate`` (the shape from a partial point cloud), ``adapt``
-(a new object's code fitted to its scenes).
+template and its rendering), ``memory`` (the training scenes a run keeps for ``estimate``),
+``estimate`` (the shape from a partial point cloud), ``adapt`` (a new object's code fitted to
+its scenes).
 """
 
 from __future__ import annotations

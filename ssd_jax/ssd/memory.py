@@ -1,8 +1,9 @@
 """SSD's scene memory: each training scene's ground-truth surface, kept with the contact set and
 force that deformed it, for the anchored state estimate (``ssd_jax.ssd.estimate``).
 
-A run writes it once, when training starts, as ``scene_memory.npz``; runs written before it existed
-have none (``load_memory`` gives None) and estimate with the template alone.
+A run writes it when training starts, as ``scene_memory.npz`` (about 0.24 MB per scene: 10,000
+points and normals in float32); runs written before it existed have none (``load_memory`` gives
+None) and estimate with the template alone.
 
     memory = build_memory(train, trivial_patches, config)
     save_memory(memory, run_dir)
