@@ -104,9 +104,9 @@ def plane_heights(model: TrainedModel, patches: np.ndarray) -> np.ndarray:
 
 
 def plane_memory(model: TrainedModel, contacts: list[np.ndarray], heights: list[float]) -> SceneMemory:
-    """A memory of object 0's planes: scene i is the plane z = heights[i] (its kept points a grid of
-    [-0.4, 0.4]^2), deformed by contacts[i] (P, 3) under the force (1, 0, 0)."""
-    grid = np.stack(np.meshgrid(np.linspace(-0.4, 0.4, 40), np.linspace(-0.4, 0.4, 40)), -1).reshape(-1, 2)
+    """A memory of object 0's planes: scene i is the plane z = heights[i] (its kept points a 100 x 100
+    grid of [-0.4, 0.4]^2, as many as a run keeps), deformed by contacts[i] (P, 3) under the force (1, 0, 0)."""
+    grid = np.stack(np.meshgrid(np.linspace(-0.4, 0.4, 100), np.linspace(-0.4, 0.4, 100)), -1).reshape(-1, 2)
     surface = np.stack([np.column_stack([grid, np.full(len(grid), h)]) for h in heights]).astype(np.float32)
     count = len(contacts)
     return SceneMemory(object_id=np.zeros(count, np.int64), deform_id=np.arange(count, dtype=np.int64),
@@ -180,6 +180,19 @@ def test_adapt_fits_the_code_of_a_new_object_with_the_networks_frozen():
     mesh = methods.get("ssd").render(adapted, 1, None, np.zeros(3))
     np.testing.assert_allclose(mesh.vertices[:, 2], 0.25, atol=0.01)
 
+
+
+def test_adapted_object_joins_the_scene_memory_and_is_estimated_from_its_scenes():
+    model = plane_ssd(height_from="object code")
+    contact = np.random.default_rng(5).uniform(-0.3, 0.3, (12, 3)).astype(np.float32)
+    model = with_memory(model, plane_memory(model, [contact], [0.0]))
+    adapted = adapt(model, plane_scene(1, None, 0.25), [plane_scene(1, 7, 0.25)])
+    memory = adapted.extras["scene_memory"]
+    assert memory.object_id.tolist() == [0, 1, 1] and memory.deform_id.tolist() == [0, -1, 7]
+    np.testing.assert_array_equal(memory.surface[0], model.extras["scene_memory"].surface[0])
+    answer = ssd_estimate.estimate(adapted, 1, np.array([1.0, 0.0, 0.0]), plane_points(0.25))
+    assert isinstance(answer, methods.SurfacePoints)  # the new object's own scenes anchor it
+    np.testing.assert_allclose(answer.points[:, 2], 0.25, atol=0.01)  # the plane its code gives
 
 def test_adapt_fine_tunes_only_the_parts_it_names():
     model = plane_ssd(height_from="object code")

@@ -13,7 +13,9 @@ encoder, Psi and OD) over the same scenes, at a small rate (alpha's own rate
 fitted together in one loop, one compilation instead of two). The nominal scene's contact
 patch follows training's rule (``train.trivial_contacts``) at the trained
 patches' size. The adapted model renders the new object like any trained
-one; its ``train_seconds`` is the adaptation's wall time.
+one, and where the run keeps a scene memory (``ssd_jax.ssd.memory``) the new
+object's scenes join it, so that ``estimate`` starts from them too; its
+``train_seconds`` is the adaptation's wall time.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from ssd_jax.data import Dataset, Scene
 from ssd_jax.methods import TrainedModel, check_new_object
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.config import SSDConfig
+from ssd_jax.ssd.memory import build_memory, joined
 from ssd_jax.ssd.reconstruct import template_of
 from ssd_jax.ssd.train import batch_loss, check_training_set, scene_arrays, trivial_contacts
 
@@ -131,9 +134,12 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
         params, _ = _fit(params, batch, jax.random.fold_in(key, 1), jnp.int32(object_id), model.config,
                          config.finetune_steps, config.finetune_rates(), config.finetune_parts)
     jax.block_until_ready(params)
+    memory = model.extras.get("scene_memory")
+    if memory is not None:
+        memory = joined(memory, build_memory(dataset, patches, model.config))
     return dataclasses.replace(
         model, params=params, num_params=ssd_model.count_params(params)["total"],
         train_seconds=time.perf_counter() - started, epochs=0,
-        extras={**model.extras, "trivial_contacts": patches,
+        extras={**model.extras, "trivial_contacts": patches, "scene_memory": memory,
                 "trained_objects": frozenset({*model.extras["trained_objects"], object_id})})
 

@@ -8,6 +8,7 @@ None) and estimate with the template alone.
     memory = build_memory(train, trivial_patches, config)
     save_memory(memory, run_dir)
     memory = load_memory(run_dir)                  # or None
+    memory = joined(memory, build_memory(new_scenes, patches, config))   # a new object's rows added
     row = memory.best_fitting_row(object_id, observed_draw)   # or None: no scene of that object
 
 Arrays (n scenes): object_id (n,) int64; deform_id (n,) int64, NOMINAL for a nominal scene; surface
@@ -83,6 +84,24 @@ class SceneMemory:
             return int(rows[np.argmin(fits)])
         plausible = rows[fits <= (1 + fit_tolerance) * fits.min()]
         return int(plausible[np.argmin(np.linalg.norm(self.force[plausible] - np.asarray(force), axis=1))])
+
+
+def joined(first: SceneMemory, second: SceneMemory) -> SceneMemory:
+    """``first``'s rows, then ``second``'s, their contact sets padded to the larger size; memories
+    keeping different numbers of points per scene are refused."""
+    if first.surface.shape[1] != second.surface.shape[1]:
+        raise DataError(f"memories keep {first.surface.shape[1]} and {second.surface.shape[1]} points per "
+                        "scene; they cannot be joined")
+    size = max(first.contact.shape[1], second.contact.shape[1])
+
+    def padded(array: np.ndarray) -> np.ndarray:
+        missing = size - array.shape[1]
+        return np.concatenate([array, np.zeros((len(array), missing, *array.shape[2:]), array.dtype)], axis=1)
+
+    rows = {name: np.concatenate([getattr(first, name), getattr(second, name)]) for name in FIELDS
+            if name not in ("contact", "contact_mask")}
+    return SceneMemory(**rows, contact=np.concatenate([padded(first.contact), padded(second.contact)]),
+                       contact_mask=np.concatenate([padded(first.contact_mask), padded(second.contact_mask)]))
 
 
 def build_memory(train: Dataset, trivial_patches: dict[int, np.ndarray], config: SSDConfig) -> SceneMemory:

@@ -3,6 +3,7 @@
 * Every kept point is one of its scene's surface points, and the draw is the ``nearest`` lookup's.
 * The file round-trips; a damaged one is refused, naming the file and the problem.
 * The anchor: the best one-way fit (checked by brute force), the measured force breaking near-ties.
+* Joining memories (a new object's rows) pads the contact sets.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from ssd_jax.data import DataError
 from ssd_jax.nearest.config import NearestConfig
 from ssd_jax.nearest.train import build_library
 from ssd_jax.ssd import config as ssd_configs
-from ssd_jax.ssd.memory import MEMORY_FILE, NOMINAL, SceneMemory, build_memory, load_memory, save_memory
+from ssd_jax.ssd.memory import MEMORY_FILE, NOMINAL, SceneMemory, build_memory, joined, load_memory, save_memory
 from ssd_jax.ssd.train import trivial_contacts
 from tests.helpers import make_dataset
 
@@ -101,3 +102,19 @@ def test_the_measured_force_breaks_a_near_tie_of_fits_and_only_that():
     assert memory.best_fitting_row(0, observed, np.array([0.0, 1.0, 0.0]), 0.05) == 1
     assert memory.best_fitting_row(0, observed, np.array([1.0, 0.0, 0.0]), 0.05) == 0
     assert memory.best_fitting_row(0, observed, np.array([0.0, 0.0, 1.0]), 0.05) in (0, 1)
+
+
+def test_joined_memories_pad_contacts_and_refuse_other_point_counts(dataset_and_memory):
+    _, memory = dataset_and_memory
+    wide = planes_memory([0.0], [[1, 0, 0]])
+    wide = dataclasses.replace(wide, surface=np.zeros((1, memory.surface.shape[1], 3), np.float32),
+                               normals=np.zeros((1, memory.surface.shape[1], 3), np.float32),
+                               contact=np.ones((1, 2 * memory.contact.shape[1], 3), np.float32),
+                               contact_mask=np.ones((1, 2 * memory.contact.shape[1]), bool))
+    both = joined(memory, wide)
+    rows, size = len(memory.object_id), memory.contact.shape[1]
+    assert both.contact.shape == (rows + 1, 2 * size, 3)
+    np.testing.assert_array_equal(both.contact_mask[:rows, :size], memory.contact_mask)
+    assert not both.contact_mask[:rows, size:].any() and both.contact_mask[rows].all()
+    with pytest.raises(DataError, match="cannot be joined"):
+        joined(memory, planes_memory([0.0], [[1, 0, 0]]))
