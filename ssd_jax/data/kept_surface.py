@@ -2,6 +2,7 @@
 answer with a remembered training surface keep it (the ``nearest`` lookup, SSD's scene memory).
 
     points, normals = kept_surface(scene, count=10_000, seed=0)   # (count, 3) float32 each
+    rows = kept_rows(scenes, count=10_000, seed=0)    # every scene's ids and kept points, stacked
 
 The draw depends on (seed, object id, deform id) only, so two methods keeping the same scene with
 the same seed keep the same points.
@@ -9,10 +10,14 @@ the same seed keep the same points.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ssd_jax.data.scene import Scene
+
+NOMINAL = -1  # deform id of a nominal scene in kept rows
 
 
 def kept_surface(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -24,3 +29,15 @@ def kept_surface(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.nd
     on = scene.on_surface
     _, nearest = cKDTree(scene.points[on]).query(points)
     return points.astype(np.float32), scene.normals[on][nearest].astype(np.float32)
+
+
+def kept_rows(scenes: Sequence[Scene], count: int, seed: int) -> dict[str, np.ndarray]:
+    """The scenes' ids and kept surfaces as arrays: object_id (n,) and deform_id (n,) int64 (NOMINAL
+    for a nominal scene), surface and normals (n, count, 3) float32."""
+    kept = [kept_surface(scene, count, seed) for scene in scenes]
+    return {
+        "object_id": np.array([s.object_id for s in scenes], np.int64),
+        "deform_id": np.array([NOMINAL if s.is_nominal else s.deform_id for s in scenes], np.int64),
+        "surface": np.stack([points for points, _ in kept]),
+        "normals": np.stack([normals for _, normals in kept]),
+    }

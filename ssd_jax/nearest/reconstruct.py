@@ -15,10 +15,11 @@ from typing import Sequence
 import numpy as np
 
 from ssd_jax.data import Scene
+from ssd_jax.data.kept_surface import NOMINAL
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints, TrainedModel
 from ssd_jax.nearest.loss import feature_distances
 from ssd_jax.nearest.model import features
-from ssd_jax.nearest.train import NOMINAL, Library
+from ssd_jax.nearest.train import Library
 
 
 def nearest_row(library: Library, object_id: int, force: np.ndarray | None,

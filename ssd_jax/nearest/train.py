@@ -22,7 +22,7 @@ import numpy as np
 
 from ssd_jax import training
 from ssd_jax.data import DataError, Dataset
-from ssd_jax.data.kept_surface import kept_surface
+from ssd_jax.data.kept_surface import kept_rows
 from ssd_jax.io import write_atomically, write_json
 from ssd_jax.methods import TrainedModel
 from ssd_jax.nearest.config import NearestConfig
@@ -30,14 +30,13 @@ from ssd_jax.nearest.model import Standardiser, features
 
 CONFIG_FILE = "config.json"
 LIBRARY_FILE = "library.npz"
-NOMINAL = -1  # deform id of a nominal scene in the library
 
 
 @dataclasses.dataclass(frozen=True)
 class Library:
     """The training scenes a lookup can answer with, as arrays.
 
-    object_id (n,) int, deform_id (n,) int (NOMINAL for a nominal scene),
+    object_id (n,) int, deform_id (n,) int (``kept_surface.NOMINAL`` for a nominal scene),
     features (n, 6) raw features (zeros for a nominal scene), surface (n, P, 3)
     and normals (n, P, 3) float32; the standardiser of the deformed rows.
     """
@@ -54,17 +53,10 @@ def build_library(train: Dataset, config: NearestConfig) -> Library:
     """The library of every training scene."""
     if not isinstance(train, Dataset) or len(train) == 0:
         raise DataError("training set has no scenes")
-    kept = [kept_surface(s, config.surface_points, config.seed) for s in train]
     rows = np.array([np.zeros(6) if s.is_nominal else features(s.force, s.contact) for s in train])
     deformed = np.array([not s.is_nominal for s in train])
-    return Library(
-        object_id=np.array([s.object_id for s in train], np.int64),
-        deform_id=np.array([NOMINAL if s.is_nominal else s.deform_id for s in train], np.int64),
-        features=rows,
-        surface=np.stack([points for points, _ in kept]),
-        normals=np.stack([normals for _, normals in kept]),
-        standardiser=Standardiser.fit(rows[deformed]),
-    )
+    return Library(**kept_rows(list(train), config.surface_points, config.seed), features=rows,
+                   standardiser=Standardiser.fit(rows[deformed]))
 
 
 def save_library(library: Library, path: Path) -> None:

@@ -11,7 +11,7 @@ None) and estimate with the template alone.
     memory = joined(memory, build_memory(new_scenes, patches, config))   # a new object's rows added
     row = memory.best_fitting_row(object_id, observed_draw)   # or None: no scene of that object
 
-Arrays (n scenes): object_id (n,) int64; deform_id (n,) int64, NOMINAL for a nominal scene; surface
+Arrays (n scenes): object_id (n,) int64; deform_id (n,) int64, ``kept_surface.NOMINAL`` for a nominal scene; surface
 and normals (n, P, 3) float32, P = ``scoring.EVAL_SURFACE_POINTS`` points drawn with the run's seed
 as the ``nearest`` lookup draws them (``ssd_jax.data.kept_surface``); contact (n, C, 3) float32 and
 contact_mask (n, C) bool, the padded contact set the force encoder saw in training (a nominal
@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ssd_jax.data import DataError, Dataset
-from ssd_jax.data.kept_surface import kept_surface
+from ssd_jax.data.kept_surface import kept_rows
 from ssd_jax.data.packing import pad_contacts
 from ssd_jax.io import write_atomically
 from ssd_jax.scoring import EVAL_SURFACE_POINTS
@@ -38,7 +38,6 @@ from ssd_jax.ssd.config import SSDConfig
 from ssd_jax.ssd.reconstruct import contact_points
 
 MEMORY_FILE = "scene_memory.npz"
-NOMINAL = -1  # deform id of a nominal scene
 FIELDS = ("object_id", "deform_id", "surface", "normals", "contact", "contact_mask", "force")
 
 
@@ -108,14 +107,9 @@ def build_memory(train: Dataset, trivial_patches: dict[int, np.ndarray], config:
     """The memory of every scene of ``train``, its points drawn with ``config.seed``."""
     if len(train) == 0:
         raise DataError("training set has no scenes")
-    kept = [kept_surface(scene, EVAL_SURFACE_POINTS, config.seed) for scene in train]
     contacts, masks = pad_contacts([contact_points(s, trivial_patches, config.max_contact_points) for s in train])
     return SceneMemory(
-        object_id=np.array([s.object_id for s in train], np.int64),
-        deform_id=np.array([NOMINAL if s.is_nominal else s.deform_id for s in train], np.int64),
-        surface=np.stack([points for points, _ in kept]),
-        normals=np.stack([normals for _, normals in kept]),
-        contact=contacts, contact_mask=masks,
+        **kept_rows(list(train), EVAL_SURFACE_POINTS, config.seed), contact=contacts, contact_mask=masks,
         force=np.stack([s.force for s in train]).astype(np.float32),
     )
 

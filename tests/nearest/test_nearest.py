@@ -6,7 +6,7 @@ import pytest
 from ssd_jax import methods, scoring
 from ssd_jax.data import Dataset, splits
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints
-from ssd_jax.nearest.train import NOMINAL
+from ssd_jax.data.kept_surface import NOMINAL
 from tests.helpers import make_dataset
 
 

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from ssd_jax.data import DataError
+from ssd_jax.data.kept_surface import NOMINAL
 from ssd_jax.nearest.config import NearestConfig
 from ssd_jax.nearest.train import build_library
 from ssd_jax.ssd import config as ssd_configs
-from ssd_jax.ssd.memory import MEMORY_FILE, NOMINAL, SceneMemory, build_memory, joined, load_memory, save_memory
+from ssd_jax.ssd.memory import MEMORY_FILE, SceneMemory, build_memory, joined, load_memory, save_memory
 from ssd_jax.ssd.train import trivial_contacts
 from tests.helpers import make_dataset
 
