@@ -57,6 +57,26 @@ def matmul_gflops(size: int = 1024, repeats: int = 30, warmup: int = 10) -> floa
     return 2.0 * size**3 / (timing["median_ms"] * 1e-3) / 1e9
 
 
+def stream_gbps(numbers: int = 1 << 24, repeats: int = 20, warmup: int = 5) -> float:
+    """Jitted float32 ``a * 0.5 + b`` over ``numbers`` elements each, in GB/s of memory traffic
+    (two arrays read, one written: 12 bytes an element): the rate of a pass no cache holds
+    (64 MB an array by default)."""
+    key_a, key_b = jax.random.split(jax.random.PRNGKey(1))
+    a = jax.random.normal(key_a, (numbers,), jnp.float32)
+    b = jax.random.normal(key_b, (numbers,), jnp.float32)
+    scaled_sum = jax.jit(lambda x, y: x * 0.5 + y)
+    timing = time_call(lambda: scaled_sum(a, b), repeats=repeats, warmup=warmup)
+    return 12.0 * numbers / (timing["median_ms"] * 1e-3) / 1e9
+
+
+def compiled_cost(jitted: Callable, *args) -> dict:
+    """XLA's own count for one call of ``jitted(*args)``: ``gflop`` and ``gb_accessed``
+    (``Compiled.cost_analysis``; lowering and compiling run nothing and donate nothing)."""
+    cost = jitted.lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return {"gflop": float(cost["flops"]) / 1e9, "gb_accessed": float(cost["bytes accessed"]) / 1e9}
+
+
 def machine_info(matmul_size: int = 1024) -> dict:
     """The machine's description and its matmul reference, measured now."""
     return {

@@ -29,7 +29,9 @@ deformed ones; an upper bound, since VIRDO's pretraining may stop early). At
 the paper preset also the steps on the scenes' rows as packed (``rows_as_packed``:
 the point gradients and neighbour search on every row, before the
 surface-first layout of ``ssd_jax.virdo.data``) and a breakdown of one scene's
-loss, gradient and correspondence Chamfer (``breakdown_ms``).
+loss, gradient and correspondence Chamfer (``breakdown_ms``), and each step's floor on this
+machine (``floor``, ``virdo_floor``): XLA's FLOP count of the compiled step at the matmul
+reference, plus Adam's least memory traffic at the streaming rate, both rates measured then.
 
 Host memory: the package sets glibc's malloc to keep freed buffers
 (``ssd_jax.host_memory``); the benchmark then runs itself again in a child
@@ -41,6 +43,7 @@ before that setting) and puts the child's step times under
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -52,8 +55,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
-from benchmarks.common import machine_info, markdown_table, ssd_render_flops, time_call, write_json
+from benchmarks.common import (compiled_cost, machine_info, markdown_table, matmul_gflops, ssd_render_flops,
+                               stream_gbps, time_call, write_json)
 from ssd_jax import host_memory, training
 from ssd_jax.chamfer import one_way
 from ssd_jax.data import Dataset, load
@@ -179,35 +184,84 @@ def _virdo_packs(config: VirdoConfig, nominal, deformed, surface_first: bool = T
             rows(virdo_data.pack(nominal), config.main.points_per_step))
 
 
+def _virdo_steps(config: VirdoConfig, params: dict, nominal, deformed, surface_first: bool = True) -> dict:
+    """{"pretrain": ..., "main": ...}, each (the trainer's jitted step, a fresh state of its own
+    copies of the stage's trainable parts, batch_of_step) on the rows the trainers lay out
+    (``virdo_train.step_rows``), or, with ``surface_first=False``, on the scenes' rows as packed."""
+    packed_nominal, packed_deformed, main_nominal = _virdo_packs(config, nominal, deformed, surface_first)
+
+    def fresh(parts, optimizer, seed):  # copies: each step donates its state
+        return training.create_state(
+            jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in parts}), optimizer, seed)
+
+    pre_step, pre_optimizer = virdo_train.pretrain_step(config)
+    main_fn, main_optimizer = virdo_train.main_step(config)
+    frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
+    return {
+        "pretrain": (pre_step, fresh(virdo_train.PRETRAIN_PARTS, pre_optimizer, 0),
+                     lambda k: {"data": packed_nominal, "index": jnp.int32(k % packed_nominal.num_scenes)}),
+        "main": (main_fn, fresh(virdo_train.MAIN_PARTS, main_optimizer, 1),
+                 lambda k: {"data": packed_deformed, "nominal": main_nominal, "frozen": frozen,
+                            "index": jnp.int32(k % packed_deformed.num_scenes)}),
+    }
+
+
 def _virdo_stage(config: VirdoConfig, params: dict, nominal, deformed, repeats: int,
                  surface_first: bool = True) -> dict:
-    """Median step times (ms) of VIRDO's stage 1 and stage 2 for one config, on the rows the
-    trainers lay out (``virdo_train.step_rows``), or, with ``surface_first=False``, on the scenes'
-    rows as packed (every row's point gradient and neighbour search: the step before the
+    """Median step times (ms) of VIRDO's stage 1 and stage 2 for one config (``_virdo_steps``;
+    ``surface_first=False``: every row's point gradient and neighbour search, the step before the
     surface-first layout)."""
-    packed_nominal, packed_deformed, main_nominal = _virdo_packs(config, nominal, deformed, surface_first)
-    pre_step, pre_optimizer = virdo_train.pretrain_step(config)
-    pre_state = training.create_state(  # a copy: the step donates it, stage 2 needs the original
-        jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in virdo_train.PRETRAIN_PARTS}),
-        pre_optimizer, 0,
-    )
-    pretrain = time_steps(
-        pre_step, pre_state,
-        lambda k: {"data": packed_nominal, "index": jnp.int32(k % packed_nominal.num_scenes)},
-        repeats,
-    )
-    frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
-    main_fn, main_optimizer = virdo_train.main_step(config)
-    main_state = training.create_state(
-        jax.tree_util.tree_map(jnp.copy, {k: params[k] for k in virdo_train.MAIN_PARTS}), main_optimizer, 1
-    )
-    main = time_steps(
-        main_fn, main_state,
-        lambda k: {"data": packed_deformed, "nominal": main_nominal, "frozen": frozen,
-                   "index": jnp.int32(k % packed_deformed.num_scenes)},
-        repeats,
-    )
-    return {"pretrain_step_ms": pretrain["median_ms"], "main_step_ms": main["median_ms"]}
+    return {f"{stage}_step_ms": time_steps(step_fn, state, batch_of_step, repeats)["median_ms"]
+            for stage, (step_fn, state, batch_of_step) in
+            _virdo_steps(config, params, nominal, deformed, surface_first).items()}
+
+
+def adam_update_ms(trainable: dict, learning_rate: float, repeats: int) -> float:
+    """Median ms of ``optax.adam``'s update and its application alone on a copy of ``trainable``
+    (jitted, parameters and state donated, a constant gradient): the optimiser's share of a step."""
+    optimizer = optax.adam(learning_rate)
+
+    @functools.partial(jax.jit, donate_argnums=(0, 1))
+    def update(params, opt_state, grads):
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    params = jax.tree_util.tree_map(jnp.copy, trainable)
+    grads = jax.tree_util.tree_map(lambda leaf: jnp.full_like(leaf, 1e-3), trainable)
+    carry = [params, optimizer.init(params)]
+
+    def one():
+        carry[0], carry[1] = update(carry[0], carry[1], grads)
+        return carry
+
+    return time_call(one, repeats)["median_ms"]
+
+
+def virdo_floor(config: VirdoConfig, params: dict, nominal, deformed, repeats: int) -> dict:
+    """The least time each of VIRDO's steps could take on this machine, from rates measured now.
+
+    Per stage: XLA's FLOP count of the compiled step (``compiled_cost``) over the matmul
+    reference (``compute_floor_ms``: every flop at the best dense rate), plus Adam's least memory
+    traffic, 24 bytes a trainable parameter (its value and two moments read and written, the
+    gradient fused in), over the streaming rate (``optimizer_floor_ms``); and Adam's update timed
+    alone (``adam_update_ms``). At the paper's sizes, where neither the activations nor the
+    parameters fit in cache, no step of the same arithmetic takes less than ``floor_ms``.
+    """
+    rates = {"matmul_gflops": matmul_gflops(), "stream_gbps": stream_gbps()}
+    floor = {"rates": rates}
+    rate_of_stage = {"pretrain": config.pretrain.lr, "main": config.main.lr}
+    for stage, (step_fn, state, batch_of_step) in _virdo_steps(config, params, nominal, deformed).items():
+        cost = compiled_cost(step_fn, state, batch_of_step(0))
+        count = sum(leaf.size for leaf in jax.tree_util.tree_leaves(state.params))
+        compute = cost["gflop"] / rates["matmul_gflops"] * 1e3
+        optimizer = 24 * count / (rates["stream_gbps"] * 1e9) * 1e3
+        floor[stage] = {
+            "gflop_per_step": cost["gflop"], "xla_gb_accessed": cost["gb_accessed"],
+            "trainable_parameters": count, "compute_floor_ms": compute,
+            "optimizer_floor_ms": optimizer, "floor_ms": compute + optimizer,
+            "adam_update_ms": adam_update_ms(state.params, rate_of_stage[stage], repeats),
+        }
+    return floor
 
 
 def _virdo_breakdown(config: VirdoConfig, params: dict, nominal, deformed, repeats: int) -> dict:
@@ -272,6 +326,7 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
     rows[paper_preset]["rows_as_packed"] = _virdo_stage(  # before the surface-first layout
         config, params, nominal, deformed, paper_repeats, surface_first=False)
     rows[paper_preset]["breakdown_ms"] = _virdo_breakdown(config, params, nominal, deformed, paper_repeats)
+    rows[paper_preset]["floor"] = virdo_floor(config, params, nominal, deformed, max(paper_repeats, 3))
     default, paper = rows[preset], rows[paper_preset]
     return {
         "preset": preset,
@@ -366,6 +421,14 @@ def main(argv=None) -> dict:
     print("SSD step breakdown (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in ssd["breakdown_ms"].items()))
     print(f"VIRDO {virdo_paper} breakdown (ms): " + ", ".join(
         f"{k} {v:.1f}" for k, v in virdo["presets"][virdo_paper]["breakdown_ms"].items()))
+    floor = virdo["presets"][virdo_paper]["floor"]
+    print(f"VIRDO {virdo_paper} floor at {floor['rates']['matmul_gflops']:.0f} GFLOP/s and "
+          f"{floor['rates']['stream_gbps']:.1f} GB/s (ms): " + "; ".join(
+              f"{stage} {row['gflop_per_step']:.1f} GFLOP -> {row['compute_floor_ms']:.1f} + Adam's "
+              f"{row['trainable_parameters'] / 1e6:.1f}M parameters {row['optimizer_floor_ms']:.1f} = "
+              f"{row['floor_ms']:.1f} (Adam alone {row['adam_update_ms']:.1f}; step "
+              f"{virdo['presets'][virdo_paper][stage + '_step_ms']:.1f})"
+              for stage, row in floor.items() if stage != "rates"))
     print(f"paper-preset training estimate: SSD {ssd['paper_preset_minutes']:.1f} min "
           f"({ssd['paper_preset_steps']} steps); VIRDO {virdo['paper_preset_minutes']:.0f} min "
           f"(no early stop)")

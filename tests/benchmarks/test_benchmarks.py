@@ -3,10 +3,12 @@
 import json
 import math
 
+import jax
+import jax.numpy as jnp
 import pytest
 
 from benchmarks import render_latency, train_throughput
-from benchmarks.common import time_call
+from benchmarks.common import compiled_cost, stream_gbps, time_call
 
 
 def _positive(value) -> bool:
@@ -14,9 +16,20 @@ def _positive(value) -> bool:
 
 
 def test_time_call_waits_for_the_result():
-    timing = time_call(lambda: __import__("jax").numpy.ones(4) * 2, repeats=3, warmup=1)
+    timing = time_call(lambda: jnp.ones(4) * 2, repeats=3, warmup=1)
     assert timing["repeats"] == 3
     assert 0 < timing["min_ms"] <= timing["median_ms"] <= timing["max_ms"]
+
+
+def test_compiled_cost_counts_a_matmuls_flops_and_bytes():
+    """(64 x 32) @ (32 x 16): 2 m k n flops; both operands read and the product written."""
+    cost = compiled_cost(jax.jit(jnp.matmul), jnp.ones((64, 32)), jnp.ones((32, 16)))
+    assert cost["gflop"] == pytest.approx(2 * 64 * 32 * 16 / 1e9)
+    assert cost["gb_accessed"] == pytest.approx(4 * (64 * 32 + 32 * 16 + 64 * 16) / 1e9)
+
+
+def test_stream_rate_is_a_finite_positive_rate():
+    assert _positive(stream_gbps(numbers=1 << 16, repeats=3, warmup=1))
 
 
 def tiny_ssd_params() -> dict:
@@ -87,3 +100,12 @@ def test_train_throughput_quick_writes_valid_json(tmp_path):
     assert ssd["breakdown_ms"]["forward (loss)"] > 0
     for key in ("scenes_per_s", "pretrain_step_ms", "main_step_ms", "paper_preset_minutes"):
         assert _positive(virdo[key]), key
+    floor = virdo["presets"]["smoke"]["floor"]
+    assert _positive(floor["rates"]["matmul_gflops"]) and _positive(floor["rates"]["stream_gbps"])
+    for stage in ("pretrain", "main"):
+        row = floor[stage]
+        for key in ("gflop_per_step", "compute_floor_ms", "optimizer_floor_ms", "adam_update_ms"):
+            assert _positive(row[key]), (stage, key)
+        assert row["floor_ms"] == pytest.approx(row["compute_floor_ms"] + row["optimizer_floor_ms"])
+        assert row["optimizer_floor_ms"] == pytest.approx(
+            24 * row["trainable_parameters"] / (floor["rates"]["stream_gbps"] * 1e9) * 1e3)
