@@ -237,17 +237,20 @@ def adam_update_ms(trainable: dict, learning_rate: float, repeats: int) -> float
     return time_call(one, repeats)["median_ms"]
 
 
-def virdo_floor(config: VirdoConfig, params: dict, nominal, deformed, repeats: int) -> dict:
+def virdo_floor(config: VirdoConfig, params: dict, nominal, deformed, repeats: int,
+                rate_sizes: tuple[int, int] = (1024, 1 << 24)) -> dict:
     """The least time each of VIRDO's steps could take on this machine, from rates measured now.
 
     Per stage: XLA's FLOP count of the compiled step (``compiled_cost``) over the matmul
     reference (``compute_floor_ms``: every flop at the best dense rate), plus Adam's least memory
     traffic, 24 bytes a trainable parameter (its value and two moments read and written, the
     gradient fused in), over the streaming rate (``optimizer_floor_ms``); and Adam's update timed
-    alone (``adam_update_ms``). At the paper's sizes, where neither the activations nor the
+    alone (``adam_update_ms``). ``rate_sizes``: the matmul's side and the streamed arrays' length
+    (smaller for ``--quick``). At the paper's sizes, where neither the activations nor the
     parameters fit in cache, no step of the same arithmetic takes less than ``floor_ms``.
     """
-    rates = {"matmul_gflops": matmul_gflops(), "stream_gbps": stream_gbps()}
+    matmul_size, stream_numbers = rate_sizes
+    rates = {"matmul_gflops": matmul_gflops(matmul_size), "stream_gbps": stream_gbps(stream_numbers)}
     floor = {"rates": rates}
     rate_of_stage = {"pretrain": config.pretrain.lr, "main": config.main.lr}
     for stage, (step_fn, state, batch_of_step) in _virdo_steps(config, params, nominal, deformed).items():
@@ -298,8 +301,9 @@ def _virdo_breakdown(config: VirdoConfig, params: dict, nominal, deformed, repea
 
 
 def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
-                paper_repeats: int) -> dict:
-    """VIRDO per-stage step times at the default and the paper preset; paper-schedule wall time."""
+                paper_repeats: int, rate_sizes: tuple[int, int] = (1024, 1 << 24)) -> dict:
+    """VIRDO per-stage step times at the default and the paper preset; paper-schedule wall time;
+    at the paper preset the breakdown and the floor (``virdo_floor``, its rates at ``rate_sizes``)."""
     nominal = [s for s in dataset.scenes if s.is_nominal]
     deformed = [s for s in dataset.scenes if not s.is_nominal]
     rows = {}
@@ -326,7 +330,8 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
     rows[paper_preset]["rows_as_packed"] = _virdo_stage(  # before the surface-first layout
         config, params, nominal, deformed, paper_repeats, surface_first=False)
     rows[paper_preset]["breakdown_ms"] = _virdo_breakdown(config, params, nominal, deformed, paper_repeats)
-    rows[paper_preset]["floor"] = virdo_floor(config, params, nominal, deformed, max(paper_repeats, 3))
+    rows[paper_preset]["floor"] = virdo_floor(config, params, nominal, deformed, max(paper_repeats, 3),
+                                              rate_sizes)
     default, paper = rows[preset], rows[paper_preset]
     return {
         "preset": preset,
@@ -397,7 +402,8 @@ def main(argv=None) -> dict:
     machine = {**machine_info(256 if args.quick else 1024), "host_allocator": host_memory.state()}
     paper_epochs = ssd_config.preset("paper").epochs
     ssd = bench_ssd(dataset, ssd_preset, repeats, machine["matmul_gflops"], paper_epochs)
-    virdo = bench_virdo(dataset, virdo_preset, virdo_paper, virdo_repeats, paper_repeats)
+    virdo = bench_virdo(dataset, virdo_preset, virdo_paper, virdo_repeats, paper_repeats,
+                        (256, 1 << 16) if args.quick else (1024, 1 << 24))
     result = {"machine": machine, "ssd": ssd, "virdo": virdo, "data": data_name, "quick": args.quick}
     if not (args.quick or args.no_baseline):
         forwarded = [f"--repeats={args.repeats}", f"--virdo-repeats={args.virdo_repeats}",
