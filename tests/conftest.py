@@ -1,9 +1,17 @@
-"""Shared pytest fixtures: small hand-built datasets and JAX on the CPU."""
+"""Shared pytest fixtures: small hand-built datasets and JAX on the CPU.
+
+The suite's XLA compiles with its backend optimisations off (as the data-parallel
+subprocesses do): its tiny models spend most of their time compiling, and
+optimised machine code gains them nothing. The optimisations of XLA's graph
+(fusion, layout) still run. Subprocesses the tests start inherit the setting;
+a caller's own ``XLA_FLAGS`` replaces it.
+"""
 
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1 "
+                      "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
 
 import pytest  # noqa: E402
 
