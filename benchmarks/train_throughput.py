@@ -307,7 +307,7 @@ def bench_virdo(dataset: Dataset, preset: str, paper_preset: str, repeats: int,
     nominal = [s for s in dataset.scenes if s.is_nominal]
     deformed = [s for s in dataset.scenes if not s.is_nominal]
     rows = {}
-    for name, count in ((preset, repeats), (paper_preset, paper_repeats)):
+    for name, count in {preset: repeats, paper_preset: paper_repeats}.items():  # once if the same
         config = virdo_config.preset(name)
         params = virdo_model.fresh_params(config, dataset.num_objects)  # the loop's last: the paper's
         times = _virdo_stage(config, params, nominal, deformed, count)
