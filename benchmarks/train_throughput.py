@@ -185,8 +185,8 @@ def _virdo_packs(config: VirdoConfig, nominal, deformed, surface_first: bool = T
 
 
 def _virdo_steps(config: VirdoConfig, params: dict, nominal, deformed, surface_first: bool = True) -> dict:
-    """{"pretrain": ..., "main": ...}, each (the trainer's jitted step, a fresh state of its own
-    copies of the stage's trainable parts, batch_of_step) on the rows the trainers lay out
+    """{"pretrain": ..., "main": ...}, each (the trainer's jitted step, its optimiser, a fresh state
+    of its own copies of the stage's trainable parts, batch_of_step) on the rows the trainers lay out
     (``virdo_train.step_rows``), or, with ``surface_first=False``, on the scenes' rows as packed."""
     packed_nominal, packed_deformed, main_nominal = _virdo_packs(config, nominal, deformed, surface_first)
 
@@ -198,9 +198,9 @@ def _virdo_steps(config: VirdoConfig, params: dict, nominal, deformed, surface_f
     main_fn, main_optimizer = virdo_train.main_step(config)
     frozen = {k: params[k] for k in virdo_train.PRETRAIN_PARTS}
     return {
-        "pretrain": (pre_step, fresh(virdo_train.PRETRAIN_PARTS, pre_optimizer, 0),
+        "pretrain": (pre_step, pre_optimizer, fresh(virdo_train.PRETRAIN_PARTS, pre_optimizer, 0),
                      lambda k: {"data": packed_nominal, "index": jnp.int32(k % packed_nominal.num_scenes)}),
-        "main": (main_fn, fresh(virdo_train.MAIN_PARTS, main_optimizer, 1),
+        "main": (main_fn, main_optimizer, fresh(virdo_train.MAIN_PARTS, main_optimizer, 1),
                  lambda k: {"data": packed_deformed, "nominal": main_nominal, "frozen": frozen,
                             "index": jnp.int32(k % packed_deformed.num_scenes)}),
     }
@@ -212,23 +212,23 @@ def _virdo_stage(config: VirdoConfig, params: dict, nominal, deformed, repeats: 
     ``surface_first=False``: every row's point gradient and neighbour search, the step before the
     surface-first layout)."""
     return {f"{stage}_step_ms": time_steps(step_fn, state, batch_of_step, repeats)["median_ms"]
-            for stage, (step_fn, state, batch_of_step) in
+            for stage, (step_fn, _, state, batch_of_step) in
             _virdo_steps(config, params, nominal, deformed, surface_first).items()}
 
 
-def adam_update_ms(trainable: dict, learning_rate: float, repeats: int) -> float:
-    """Median ms of ``optax.adam``'s update and its application alone on a copy of ``trainable``
-    (jitted, parameters and state donated, a constant gradient): the optimiser's share of a step."""
-    optimizer = optax.adam(learning_rate)
+def optimizer_update_ms(optimizer: optax.GradientTransformation, state: training.TrainState,
+                        repeats: int) -> float:
+    """Median ms of a trainer's optimiser update and its application alone, from ``state``'s
+    parameters and optimiser state (jitted, both donated: ``state`` is used up; a constant
+    gradient): the optimiser's share of a step."""
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
     def update(params, opt_state, grads):
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state
 
-    params = jax.tree_util.tree_map(jnp.copy, trainable)
-    grads = jax.tree_util.tree_map(lambda leaf: jnp.full_like(leaf, 1e-3), trainable)
-    carry = [params, optimizer.init(params)]
+    grads = jax.tree_util.tree_map(lambda leaf: jnp.full_like(leaf, 1e-3), state.params)
+    carry = [state.params, state.opt_state]
 
     def one():
         carry[0], carry[1] = update(carry[0], carry[1], grads)
@@ -244,25 +244,25 @@ def virdo_floor(config: VirdoConfig, params: dict, nominal, deformed, repeats: i
     Per stage: XLA's FLOP count of the compiled step (``compiled_cost``) over the matmul
     reference (``compute_floor_ms``: every flop at the best dense rate), plus Adam's least memory
     traffic, 24 bytes a trainable parameter (its value and two moments read and written, the
-    gradient fused in), over the streaming rate (``optimizer_floor_ms``); and Adam's update timed
-    alone (``adam_update_ms``). ``rate_sizes``: the matmul's side and the streamed arrays' length
-    (smaller for ``--quick``). At the paper's sizes, where neither the activations nor the
-    parameters fit in cache, no step of the same arithmetic takes less than ``floor_ms``.
+    gradient fused in), over the streaming rate (``optimizer_floor_ms``); and the stage's Adam
+    update timed alone (``adam_update_ms``, ``optimizer_update_ms``). ``rate_sizes``: the matmul's
+    side and the streamed arrays' length (smaller for ``--quick``). At the paper's sizes, where
+    neither the activations nor the parameters fit in cache, no step of the same arithmetic takes
+    less than ``floor_ms``.
     """
     matmul_size, stream_numbers = rate_sizes
     rates = {"matmul_gflops": matmul_gflops(matmul_size), "stream_gbps": stream_gbps(stream_numbers)}
     floor = {"rates": rates}
-    rate_of_stage = {"pretrain": config.pretrain.lr, "main": config.main.lr}
-    for stage, (step_fn, state, batch_of_step) in _virdo_steps(config, params, nominal, deformed).items():
+    for stage, (step_fn, optimizer, state, batch_of_step) in _virdo_steps(config, params, nominal, deformed).items():
         cost = compiled_cost(step_fn, state, batch_of_step(0))
         count = sum(leaf.size for leaf in jax.tree_util.tree_leaves(state.params))
         compute = cost["gflop"] / rates["matmul_gflops"] * 1e3
-        optimizer = 24 * count / (rates["stream_gbps"] * 1e9) * 1e3
+        traffic = 24 * count / (rates["stream_gbps"] * 1e9) * 1e3
         floor[stage] = {
             "gflop_per_step": cost["gflop"], "xla_gb_accessed": cost["gb_accessed"],
             "trainable_parameters": count, "compute_floor_ms": compute,
-            "optimizer_floor_ms": optimizer, "floor_ms": compute + optimizer,
-            "adam_update_ms": adam_update_ms(state.params, rate_of_stage[stage], repeats),
+            "optimizer_floor_ms": traffic, "floor_ms": compute + traffic,
+            "adam_update_ms": optimizer_update_ms(optimizer, state, repeats),
         }
     return floor
 

@@ -9,6 +9,8 @@ import pytest
 
 from benchmarks import render_latency, train_throughput
 from benchmarks.common import compiled_cost, stream_gbps, time_call
+from ssd_jax.virdo import config as virdo_config
+from ssd_jax.virdo import model as virdo_model
 
 
 def _positive(value) -> bool:
@@ -109,3 +111,6 @@ def test_train_throughput_quick_writes_valid_json(tmp_path):
         assert row["floor_ms"] == pytest.approx(row["compute_floor_ms"] + row["optimizer_floor_ms"])
         assert row["optimizer_floor_ms"] == pytest.approx(
             24 * row["trainable_parameters"] / (floor["rates"]["stream_gbps"] * 1e9) * 1e3)
+    counts = virdo_model.parameter_counts(virdo_config.preset("smoke"), virdo["nominal_scenes"])
+    assert floor["pretrain"]["trainable_parameters"] == counts["object_codes"] + counts["object_net"]
+    assert floor["main"]["trainable_parameters"] == counts["force_net"] + counts["deform_net"]
