@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssd_jax import io
+from ssd_jax.provenance import provenance
 from ssd_jax.io import markdown_table  # noqa: F401  (re-exported for the benchmarks)
 
 
@@ -90,10 +91,12 @@ def machine_info(matmul_size: int = 1024) -> dict:
     }
 
 
-def write_json(payload: dict, path: str | os.PathLike | None) -> None:
-    """Writes ``payload`` as indented JSON to ``path``, atomically (no-op for None)."""
+def write_json(payload: dict, path: str | os.PathLike | None, module: str) -> None:
+    """Writes ``payload`` as indented JSON to ``path``, atomically (no-op for None), with the
+    ``provenance`` of benchmark ``module`` (e.g. "benchmarks.render_latency": its commit and code
+    fingerprint, ``ssd_jax.provenance``)."""
     if path is not None:
-        io.write_json(payload, path, sort_keys=True)
+        io.write_json({**payload, "provenance": provenance((module,))}, path, sort_keys=True)
 
 
 def kernel_macs(layers) -> int:

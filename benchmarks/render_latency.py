@@ -31,6 +31,7 @@ import numpy as np
 from skimage import measure
 
 from benchmarks.common import machine_info, markdown_table, ssd_render_flops, time_call, write_json
+from ssd_jax import host_memory
 from ssd_jax.ssd.reconstruct import cylinder_template, render_vertices
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import model as ssd_model
@@ -203,9 +204,10 @@ def main(argv=None) -> dict:
           + ", ".join(f"{k} {v:.2f}" for k, v in ssd["breakdown_ms"].items()))
     print(f"SSD ({ssd['vertices']} vertices) is {result['ssd_speedup_over_virdo']:.0f}x faster than "
           f"VIRDO at {virdo['resolution']}^3")
-    write_json(result, args.json)
+    write_json(result, args.json, "benchmarks.render_latency")
     return result
 
 
 if __name__ == "__main__":
+    host_memory.retain_freed_buffers()
     main()

@@ -37,7 +37,7 @@ import jax
 import numpy as np
 
 from benchmarks.common import machine_info, markdown_table, write_json
-from ssd_jax import sim, training
+from ssd_jax import host_memory, sim, training
 from ssd_jax.data import Dataset, load
 from ssd_jax.io import write_text
 from ssd_jax.ssd import config as ssd_config
@@ -214,11 +214,12 @@ def main(argv: list[str] | None = None) -> dict:
     print(markdown, end="")
     for entry in skipped:
         print(f"skipped {entry['method']} on {entry['devices']} devices, {entry['objects']} objects: {entry['reason']}")
-    write_json(report, args.json)
+    write_json(report, args.json, "benchmarks.scaling")
     if args.table:
         write_text(markdown, args.table)
     return report
 
 
 if __name__ == "__main__":
+    host_memory.retain_freed_buffers()
     main()

@@ -444,9 +444,10 @@ def main(argv=None) -> dict:
               f"{base['ssd']['step_ms']:.1f} ms ({base['ssd']['fraction_of_matmul']:.0%} of matmul); "
               + "; ".join(f"VIRDO {name} pretrain {row['pretrain_step_ms']:.1f} ms, main {row['main_step_ms']:.1f} ms"
                           for name, row in base["virdo"].items()))
-    write_json(result, args.json)
+    write_json(result, args.json, "benchmarks.train_throughput")
     return result
 
 
 if __name__ == "__main__":
+    host_memory.retain_freed_buffers()
     main()

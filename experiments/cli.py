@@ -15,6 +15,8 @@ from __future__ import annotations
 import sys
 from typing import Callable
 
+from ssd_jax import host_memory
+
 USER_ERRORS = (ValueError, OSError, FloatingPointError)
 DEBUG_FLAG = "--debug"
 
@@ -25,10 +27,12 @@ def one_line(error: BaseException) -> str:
 
 
 def run(main: Callable[[list[str]], object], argv: list[str] | None = None) -> None:
-    """Calls ``main(argv)`` (default: the process's arguments, ``--debug`` removed) the module docstring's way."""
+    """Applies the host allocator setting (``ssd_jax.host_memory``), then calls ``main(argv)`` (default:
+    the process's arguments, ``--debug`` removed) the module docstring's way."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = DEBUG_FLAG in argv
     try:
+        host_memory.retain_freed_buffers()
         main([arg for arg in argv if arg != DEBUG_FLAG])
     except USER_ERRORS as error:
         if debug:

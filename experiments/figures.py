@@ -28,18 +28,16 @@ from pathlib import Path
 from typing import Sequence
 
 import matplotlib
+import numpy as np
+from matplotlib import colors as mcolors
+from matplotlib import ticker as mticker
+from matplotlib import transforms as mtransforms
+from matplotlib.collections import PolyCollection
+from matplotlib.figure import Figure
+from scipy.spatial import cKDTree
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import colors as mcolors  # noqa: E402
-from matplotlib import ticker as mticker  # noqa: E402
-from matplotlib import transforms as mtransforms  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
-
-from experiments.paper_numbers import METHOD_NAMES  # noqa: E402
-from ssd_jax.methods import SurfacePoints  # noqa: E402
+from experiments.paper_numbers import METHOD_NAMES
+from ssd_jax.methods import SurfacePoints
 
 METHOD_ORDER = ("ssd", "virdo", "nearest")  # rows and bars in this order, then any other method
 RANKING_METHOD = "ssd"  # the method whose CD ranking picks the figure scenes
@@ -221,7 +219,7 @@ def scene_views(scene, reconstructions: dict, entries: dict, path: Path) -> Path
     top, bottom = 0.62, 0.08
     fig_w = left + len(frames) * width + (len(frames) - 1) * gap + colourbar
     fig_h = top + len(methods) * (ROW_TITLE + height) + bottom
-    figure = plt.figure(figsize=(fig_w, fig_h), dpi=DPI)
+    figure = Figure(figsize=(fig_w, fig_h), dpi=DPI)
 
     def rect(x0, y_from_top, w, h):  # inches from the top-left corner → figure fraction
         return (x0 / fig_w, 1 - (y_from_top + h) / fig_h, w / fig_w, h / fig_h)
@@ -279,7 +277,6 @@ def scene_views(scene, reconstructions: dict, entries: dict, path: Path) -> Path
     colour_bar.set_label("squared distance to GT x 1e3 (CD units)", fontsize=8)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=DPI)
-    plt.close(figure)
     return path
 
 
@@ -307,9 +304,10 @@ def cd_bars(scene_keys: Sequence[tuple], metrics: dict, path: Path) -> Path:
     num_rows = max(1, -(-len(keys) // BARS_PER_ROW))
     per_row = -(-len(keys) // num_rows) if keys else 1
     width_in = max(6.0, min(13.0, 0.26 * per_row + 1.5))
-    figure, axes = plt.subplots(num_rows, 1, figsize=(width_in, 0.6 + 2.3 * num_rows), squeeze=False)
+    figure = Figure(figsize=(width_in, 0.6 + 2.3 * num_rows))
+    axes = figure.subplots(num_rows, 1, squeeze=False)
     width = 0.8 / max(1, len(methods))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for row, axis in enumerate(axes[:, 0]):
         chunk = slice(row * per_row, min(len(keys), (row + 1) * per_row))
         positions = np.arange(chunk.stop - chunk.start)
@@ -353,7 +351,6 @@ def cd_bars(scene_keys: Sequence[tuple], metrics: dict, path: Path) -> Path:
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=DPI)
-    plt.close(figure)
     return path
 
 

@@ -102,8 +102,8 @@ def _first_nearest(a: jax.Array, b: jax.Array, penalty: jax.Array) -> jax.Array:
     columns in that bucket only, the minimum of (those low bits, then the index): the smallest
     distance and, among equal ones, the first index. Each pass folds ``b``'s columns in at most
     ``EXACT_SLICES`` slices by elementwise minima, which XLA:CPU fuses into one pass over the
-    distances (as ``_near_index``); for VIRDO's 7,000 x 7,000 surface points this took 31.5 ms a
-    direction where ``argmin`` over the grid took 36.9. ``b`` is padded to whole slices with
+    distances (as ``_near_index``), faster than ``argmin`` over the grid (docs/performance_history.md).
+    ``b`` is padded to whole slices with
     columns of infinite penalty, which never win. Needs 2 ``bits`` <= 31 (``b`` under 32,768
     points); larger clouds take ``jnp.argmin``.
     """
@@ -200,7 +200,7 @@ def _near_index(a: jax.Array, b: jax.Array) -> jax.Array:
     points, folded by elementwise minima into one (n, width) array and reduced
     at the end: XLA:CPU fuses that chain into one pass that never holds the
     (n, m) grid, where a single minimum over the grid writes it to memory
-    first (0.9 ms against 8 ms for SSD's batch of 16 x 512 x 512, both ways).
+    first (docs/performance_history.md has the timings).
     ``b`` is padded to whole slices with copies of its first point, whose
     larger indices lose every tie to it.
     """

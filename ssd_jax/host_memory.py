@@ -6,10 +6,8 @@ threshold (128 KiB, growing to at most 32 MiB) with a fresh ``mmap`` and gives
 it back with ``munmap``, hands the compute threads arenas of their own, and
 trims the top of its heap beyond 128 KiB, so every training step faults its
 multi-megabyte activations back in page by page, each page zeroed by the
-kernel. On the 2-core machines of this project an elementwise pass over a
-(65536, 128) float32 array took 20 ms that way and 2.4 ms with the settings
-below; SSD's train step went from 129 ms to about 72 ms
-(``python -m benchmarks.train_throughput``, which times both).
+kernel. ``python -m benchmarks.train_throughput`` times the training steps
+with and without the settings below (docs/performance.md).
 
 The settings (``mallopt``):
 
@@ -18,9 +16,13 @@ The settings (``mallopt``):
     M_TRIM_THRESHOLD  2^31 - 1   the heap's top is not given back
 
 The cost: the process keeps its peak heap until it exits. They change no
-result, only where buffers come from. ``import ssd_jax`` applies them on a
-glibc system (elsewhere nothing is changed); ``SSD_JAX_HOST_ALLOCATOR=system``
-in the environment leaves glibc's defaults.
+result, only where buffers come from. Importing ``ssd_jax`` does not apply
+them: the entry points (``python -m ssd_jax``, the experiments, the
+benchmarks) call ``retain_freed_buffers()`` first, on a glibc system
+(elsewhere nothing is changed), and so may a library user.
+``SSD_JAX_HOST_ALLOCATOR=system`` in the environment leaves glibc's
+defaults; any other value than ``retained`` or ``system`` is refused
+(``ValueError``) by that call.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
-"""glibc's malloc settings on import (``ssd_jax.host_memory``), checked in fresh processes.
+"""glibc's malloc settings (``ssd_jax.host_memory``) and import-time side effects, in fresh processes.
 
-Each case runs a child Python that imports ssd_jax, allocates a 64 MiB array
-and reads glibc's own accounting (``mallinfo2``): with the settings, the
-block comes from the heap (no mmap'd bytes) and stays there after it is
-freed; with ``SSD_JAX_HOST_ALLOCATOR=system``, glibc maps it and unmaps it.
+Each case runs a child Python that imports ssd_jax, optionally applies the
+settings, allocates a 64 MiB array and reads glibc's own accounting
+(``mallinfo2``): with the settings, the block comes from the heap (no mmap'd
+bytes) and stays there after it is freed; with glibc's defaults (a bare
+import, or ``SSD_JAX_HOST_ALLOCATOR=system``) glibc maps it and unmaps it.
 """
 
 import json
@@ -11,13 +12,15 @@ import os
 import subprocess
 import sys
 
-import pytest
-
 CHILD = r"""
-import ctypes, json
+import ctypes, json, sys
 import numpy as np
-import ssd_jax
+import matplotlib
+import ssd_jax, ssd_jax.data, ssd_jax.sim.preview, experiments.figures
 from ssd_jax import host_memory
+
+if sys.argv[1] == "apply":
+    host_memory.retain_freed_buffers()
 
 class MallInfo2(ctypes.Structure):
     _fields_ = [(name, ctypes.c_size_t) for name in
@@ -32,23 +35,33 @@ during = libc.mallinfo2()
 del block
 after = libc.mallinfo2()
 print(json.dumps({"state": host_memory.state(), "mapped_during": during.hblkhd - before.hblkhd,
-                  "heap_during": during.arena, "heap_after": after.arena}))
+                  "heap_during": during.arena, "heap_after": after.arena,
+                  "backend": matplotlib.get_backend()}))
 """
 MIB = 2**20
 
 
-def run_child(allocator: str | None) -> subprocess.CompletedProcess:
+def run_child(allocator: str | None, apply: bool) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "SSD_JAX_HOST_ALLOCATOR"}
+    env["MPLBACKEND"] = "svg"  # a backend none of the project's modules would choose
     if allocator is not None:
         env["SSD_JAX_HOST_ALLOCATOR"] = allocator
-    return subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-c", CHILD, "apply" if apply else "import-only"], env=env,
+                          capture_output=True, text=True, timeout=120)
 
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_import_leaves_malloc_and_the_matplotlib_backend_untouched():
+    result = run_child(None, apply=False)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["state"] == "not applied"
+    assert report["mapped_during"] >= 64 * MIB  # glibc's default: a block this large is mmap'd
+    assert report["heap_after"] < 64 * MIB
+    assert report["backend"] == "svg"
 
 
-def test_import_keeps_large_blocks_on_the_heap_after_they_are_freed():
-    result = run_child(None)
+def test_applied_setting_keeps_large_blocks_on_the_heap_after_they_are_freed():
+    result = run_child(None, apply=True)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["state"] == "retained"
@@ -58,7 +71,7 @@ def test_import_keeps_large_blocks_on_the_heap_after_they_are_freed():
 
 
 def test_system_setting_leaves_glibc_mapping_large_blocks():
-    result = run_child("system")
+    result = run_child("system", apply=True)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["state"] == "system"
@@ -66,7 +79,16 @@ def test_system_setting_leaves_glibc_mapping_large_blocks():
     assert report["heap_after"] < 64 * MIB
 
 
-def test_unknown_setting_is_refused_naming_the_variable():
-    result = run_child("jemalloc")
-    assert result.returncode != 0
-    assert "SSD_JAX_HOST_ALLOCATOR" in result.stderr and "jemalloc" in result.stderr
+def test_unknown_setting_does_not_break_the_import():
+    result = run_child("jemalloc", apply=False)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["state"] == "not applied"
+
+
+def test_unknown_setting_is_refused_in_one_line_by_an_entry_point():
+    env = {**os.environ, "SSD_JAX_HOST_ALLOCATOR": "jemalloc"}
+    result = subprocess.run([sys.executable, "-m", "experiments.report", "--results", "no-such-folder"],
+                            env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "SSD_JAX_HOST_ALLOCATOR" in lines[0] and "jemalloc" in lines[0]

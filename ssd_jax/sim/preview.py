@@ -14,11 +14,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
 from ssd_jax.data import Dataset
 from ssd_jax.sim.dataset import ObjectSimulation
@@ -37,9 +34,8 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
     """Writes the preview figure of one object to ``path`` (PNG)."""
     nominal = simulation.states[0]
     cases = _shown_cases(simulation)
-    figure, axes = plt.subplots(
-        1 + len(cases), 1, figsize=(10.0, 2.6 * (1 + len(cases))), sharex=True
-    )
+    figure = Figure(figsize=(10.0, 2.6 * (1 + len(cases))))  # no pyplot: the process's backend is left alone
+    axes = figure.subplots(1 + len(cases), 1, sharex=True)
     top = axes[0]
     top.scatter(nominal[:, 2], nominal[:, 0], s=0.3, c="0.5")
     for case in simulation.load_cases:
@@ -84,7 +80,6 @@ def plot_object(simulation: ObjectSimulation, dataset: Dataset, path: Path) -> P
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=100)
-    plt.close(figure)
     return path
 
 

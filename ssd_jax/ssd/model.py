@@ -142,9 +142,9 @@ def apply_od_feature_major(params: Params, theta: jax.Array, points: jax.Array) 
     Every layer is ``layers.feature_major_dense``: its forward and both
     gradients run as full-speed CPU matrix products, where the row-major
     layers' kernel gradients contract the long point axis in the slow
-    transposed form. Measured on the SSD step (16 scenes x 1,024 points), the
-    step runs 4-9 % faster this way (interleaved runs); the forward alone runs
-    about 20 % slower than ``apply_od``'s, which rendering uses.
+    transposed form. The training step is faster this way and the forward
+    alone slower than ``apply_od``'s, which rendering uses
+    (docs/performance_history.md).
     """
     b, n, _ = points.shape
     h = layers.materialized_transpose(_encoded_rows(params, points))  # (E, B * N)
