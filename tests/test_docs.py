@@ -67,3 +67,11 @@ def test_no_dated_measurement_in_docstrings_or_comments():
                 if DATE.search(text) or TIMING.search(text):
                     offending.append(f"{path.relative_to(ROOT)}:{line}: {text.strip()[:80]}")
     assert not offending, "measurement history belongs in docs/:\n" + "\n".join(offending)
+
+
+def test_performance_page_is_the_generated_one():
+    from benchmarks import summary
+
+    page = (ROOT / "docs" / "performance.md").read_text()
+    assert page == summary.build_page(ROOT / "docs" / "results" / "benchmarks"), \
+        "docs/performance.md is stale: python -m benchmarks.summary"
