@@ -1,14 +1,16 @@
 """The interactive viewer: press an object with a force and watch SSD deform it live, in the browser (viser).
 
-    python -m ssd_jax view --run DIR [--data PATH] [--compare RUN ...] [--port 8080] [--host 0.0.0.0]
+    python -m ssd_jax view --run DIR [--data PATH] [--compare RUN ...] [--port 8080] [--host 127.0.0.1]
+                           [--save-dir DIR]
 
 Modules: ``session`` (what a view reads and computes, without a GUI: the run,
 its dataset, the training force range, contact patches, the fast SSD
-render), ``app`` (the viser server's GUI and scene; needs the ``view``
-extra), ``command`` (the subcommand's handler). Importing this package does
-not import viser.
+render), ``validate`` (what the server accepts from a page: names, forces,
+rays, choices; the one way Save PLY writes), ``app`` (the viser server's
+GUI and scene; needs the ``view`` extra), ``command`` (the subcommand's
+options and handler). Importing this package does not import viser.
 """
 
-from ssd_jax.viewer.command import command_view
+from ssd_jax.viewer.command import add_options, command_view
 
-__all__ = ["command_view"]
+__all__ = ["add_options", "command_view"]

@@ -4,18 +4,28 @@ Panel: the object; a scene of the dataset (it sets the contact patch, the
 force and the reference ground truth); fx, fy, fz sliders within the
 training range (shown beside them); the ground-truth toggle; the time per
 update; the Chamfer x 1e3 against the reference scene; one line and a
-progress bar per comparison run; a PLY path and Save. Scene: SSD's mesh
-(click it to press there: the patch is drawn in red, the force as an arrow
-ending on it), the reference scene's surface points (green, at most
-TRUTH_POINTS_SHOWN of them; the mesh turns see-through while they show),
-and each comparison run's shape below SSD's, labelled.
+progress bar per comparison run; a PLY name, an Overwrite box and Save
+PLY. Scene: SSD's mesh (click it to press there: the patch is drawn in
+red, the force as an arrow ending on it), the reference scene's surface
+points (green, at most TRUTH_POINTS_SHOWN of them; the mesh turns
+see-through while they show), and each comparison run's shape below
+SSD's, labelled.
 
 A change re-renders SSD's mesh at once (``SSDRenderer``: one compiled call)
 and pushes its vertices to every open page; the Chamfer and the comparison
 shapes (VIRDO's marching cubes take seconds) are computed by a background
 thread once the changes pause, always for the latest state.
 
-    viewer = Viewer(session, viser.ViserServer(port=8080))
+Whatever a page sends is checked against the server's own state
+(``validate``): a slider value that is not finite or lies outside the
+session's force range, an object or scene that is not one of the server's
+options, a click ray that is not finite, a PLY name that is not a bare
+``.ply`` name: each is refused with a message in the panel, the controls
+go back to the shown state, and nothing is rendered or written. Save PLY
+writes only into the save folder (``save_dir``), which the page names by
+its folder name alone.
+
+    viewer = Viewer(session, viser.ViserServer(host="127.0.0.1", port=8080), Path("views"))
     viewer.force_sliders[1].value = 2.0     # fires on_update: re-renders
     viewer.wait_idle()                      # the Chamfer and comparisons are done
 """
@@ -39,6 +49,7 @@ from ssd_jax.io import export_mesh
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints
 from ssd_jax.ssd.reconstruct import nominal_contact, to_mesh
 from ssd_jax.viewer.session import Comparison, Session, SSDRenderer, first_hit, patch_at
+from ssd_jax.viewer.validate import Refused, check_choice, check_force, check_ray, quoted, save_in_folder
 
 TIMING_WINDOW = 20  # updates in the median shown
 CLICK_SAMPLES = 20_000  # surface samples of the mesh a click's patch is taken from
@@ -169,9 +180,10 @@ class _LatestWorker:
 class Viewer:
     """The GUI and scene of one session on a viser server; every handler takes ``_lock``."""
 
-    def __init__(self, session: Session, server: viser.ViserServer):
+    def __init__(self, session: Session, server: viser.ViserServer, save_dir: Path):
         self.session = session
         self.server = server
+        self.save_dir = Path(save_dir)
         self.renderer = SSDRenderer(session.model)
         self._lock = threading.RLock()
         self._syncing = False  # True while the viewer sets its own handles (their callbacks then do nothing)
@@ -241,7 +253,9 @@ class Viewer:
         for comparison in session.comparisons:
             self.compare_texts.append(gui.add_markdown(f"**{comparison.method}** `{comparison.run_dir}`"))
             self.compare_bars.append(gui.add_progress_bar(0.0))
-        self.ply_path = gui.add_text("PLY file", str(Path.cwd() / DEFAULT_PLY))
+        gui.add_markdown(f"Save PLY writes into `{self.save_dir.name}/` on the server.")
+        self.ply_name = gui.add_text("PLY name", DEFAULT_PLY, hint=f"a bare .ply name, saved in {self.save_dir.name}/")
+        self.overwrite_checkbox = gui.add_checkbox("Overwrite", False, hint="replace a file of that name")
         self.save_button = gui.add_button("Save PLY")
         self.save_button.on_click(self._on_save)
         self.status_text = gui.add_markdown("Click the mesh to press it there.")
@@ -262,11 +276,23 @@ class Viewer:
 
     # --- handlers -----------------------------------------------------------------------------------
 
+    def _refuse(self, refusal: Refused, restore: Callable[[], None]) -> None:
+        """Shows why a page's value was refused and puts the controls back to the shown state."""
+        self.status_text.content = f"Refused: {refusal}"
+        self._sync(restore)
+
     def _on_object(self, _event) -> None:
         with self._lock:
             if self._syncing:
                 return
-            object_id = self.object_options[self.object_dropdown.value]
+            shown = next(k for k, v in self.object_options.items() if v == self.state.object_id)
+            try:
+                label = check_choice(self.object_dropdown.value, tuple(self.object_options), "object")
+            except Refused as refusal:
+                self._refuse(refusal, lambda: self._set_dropdown(self.object_dropdown, tuple(self.object_options),
+                                                                 shown))
+                return
+            object_id = self.object_options[label]
             self._sync(lambda: setattr(self.scene_dropdown, "options", self._scene_options(object_id)))
             self._apply_scene(object_id, initial_scene(self.session.scenes_of(object_id)))
 
@@ -275,7 +301,13 @@ class Viewer:
             if self._syncing:
                 return
             options = self._scene_options(self.state.object_id)
-            scene = self.session.scenes_of(self.state.object_id)[options.index(self.scene_dropdown.value)]
+            try:
+                choice = check_choice(self.scene_dropdown.value, options, "scene")
+            except Refused as refusal:
+                shown = scene_option(self.state.reference, self.session.test_keys)
+                self._refuse(refusal, lambda: self._set_dropdown(self.scene_dropdown, options, shown))
+                return
+            scene = self.session.scenes_of(self.state.object_id)[options.index(choice)]
             self._apply_scene(self.state.object_id, scene)
 
     def _apply_scene(self, object_id: int, scene: Scene) -> None:
@@ -288,7 +320,13 @@ class Viewer:
         with self._lock:
             if self._syncing:
                 return
-            force = np.array([slider.value for slider in self.force_sliders], np.float32)
+            self._sync(self._set_slider_bounds)  # a page may have sent other bounds
+            limits = self.session.force_range
+            try:
+                force = check_force([slider.value for slider in self.force_sliders], limits.low, limits.high)
+            except Refused as refusal:
+                self._refuse(refusal, lambda: self._set_sliders(self.state.force))
+                return
             self.state = dataclasses.replace(self.state, force=force)
             self._refresh()
 
@@ -298,6 +336,11 @@ class Viewer:
     def press_at(self, ray_origin, ray_direction) -> np.ndarray | None:
         """Presses SSD's shown mesh where the ray (world frame) first meets it; returns that (3,) point."""
         with self._lock:
+            try:
+                ray_origin, ray_direction = check_ray(ray_origin, ray_direction)
+            except Refused as refusal:
+                self.status_text.content = f"Refused: {refusal}"
+                return None
             mesh = to_mesh(self.vertices, self.renderer.template)
             hit = first_hit(mesh, ray_origin, ray_direction)
             if hit is None:
@@ -318,29 +361,55 @@ class Viewer:
             self._show_truth(self.truth_checkbox.value and self.state.reference is not None)
 
     def _on_save(self, _event) -> None:
+        self.save(self.ply_name.value, bool(self.overwrite_checkbox.value))
+
+    def save(self, name: object, overwrite: bool) -> Path | None:
+        """Writes SSD's shown mesh as ``save_dir / name``; the path, or None when refused or failed (the
+        panel says why)."""
         with self._lock:
-            path = Path(self.ply_path.value).expanduser()
+            mesh = to_mesh(self.vertices, self.renderer.template)
+            shown = f"{self.save_dir.name}/{name}"
             try:
-                written = export_mesh(to_mesh(self.vertices, self.renderer.template), path)
+                written = save_in_folder(lambda path: export_mesh(mesh, path), self.save_dir, name, overwrite)
+            except Refused as refusal:
+                self.status_text.content = f"Refused: {refusal}; nothing was written."
+                return None
             except OSError as error:
-                self.status_text.content = f"Could not write {path}: {error.strerror or error}"
-                return
-            self.status_text.content = f"Saved {written} ({len(self.vertices)} vertices)."
+                self.status_text.content = f"Could not write {quoted(shown)}: {error.strerror or error}"
+                return None
+            self.status_text.content = f"Saved {quoted(shown)} ({len(self.vertices)} vertices)."
+            return written
 
     # --- rendering ----------------------------------------------------------------------------------
 
     def _sync(self, change: Callable[[], None]) -> None:
         """Applies a change to the viewer's own handles with their callbacks silenced."""
-        self._syncing = True
+        syncing, self._syncing = self._syncing, True
         try:
             change()
         finally:
-            self._syncing = False
+            self._syncing = syncing
 
     def _set_sliders(self, force: np.ndarray) -> None:
         clipped = self.session.force_range.clip(force)
         for slider, value in zip(self.force_sliders, clipped):
             self._sync(lambda s=slider, v=value: setattr(s, "value", float(v)))
+
+    def _set_slider_bounds(self) -> None:
+        """Puts the sliders' bounds back to the session's force range where they differ."""
+        limits = self.session.force_range
+        for slider, low, high in zip(self.force_sliders, limits.low, limits.high):
+            if slider.min != float(low):
+                slider.min = float(low)
+            if slider.max != float(high):
+                slider.max = float(high)
+
+    @staticmethod
+    def _set_dropdown(dropdown, options: tuple[str, ...], value: str) -> None:
+        """Puts a dropdown's options and value back to the server's."""
+        if tuple(dropdown.options) != options:
+            dropdown.options = options
+        dropdown.value = value
 
     def _arrow_points(self, state: ViewState) -> np.ndarray:
         """(1, 2, 3): the force's arrow, ending on the patch's centroid, ARROW_LENGTH for the largest
@@ -447,6 +516,7 @@ class Viewer:
         text.content = f"{title}: {seconds:.2f} s{score}"
 
 
-def serve(session: Session, host: str, port: int) -> Viewer:
-    """A viser server on ``host``:``port`` (0: any free port) showing ``session``."""
-    return Viewer(session, viser.ViserServer(host=host, port=port, verbose=False))
+def serve(session: Session, host: str, port: int, save_dir: Path) -> Viewer:
+    """A viser server on ``host``:``port`` (0: any free port) showing ``session``, saving PLY files into
+    ``save_dir`` (created on the first save)."""
+    return Viewer(session, viser.ViserServer(host=host, port=port, verbose=False), save_dir)
