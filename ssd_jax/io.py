@@ -9,13 +9,16 @@ private 0600 of a temporary file.
     write_json(document, path)        # indented, strict JSON (NaN refused), atomic
     write_text(text, path)            # atomic
     read_json(path)                   # the document; ValueError naming the file if it is not JSON
+                                      # or nests deeper than the parser follows
     markdown_table(header, rows)      # GitHub-flavoured; floats to 4 significant digits
+    export_mesh(mesh, path)           # binary PLY, marked as this program's; written_by_export_mesh(path)
 """
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -59,7 +62,8 @@ def write_json(document: Any, path: str | os.PathLike, sort_keys: bool = False) 
 
 def read_json(path: str | os.PathLike) -> Any:
     """The JSON document in ``path``; ValueError naming the file, line and column when it is not
-    valid UTF-8 JSON (a hand-edited record, say), OSError when it cannot be read."""
+    valid UTF-8 JSON (a hand-edited record, say) or cannot be parsed (nested deeper than Python's
+    parser follows, a number too long), OSError when it cannot be read."""
     path = Path(path)
     data = path.read_bytes()
     try:
@@ -70,6 +74,11 @@ def read_json(path: str | os.PathLike) -> Any:
     except UnicodeDecodeError as error:
         raise ValueError(f"{path}: not valid JSON (not UTF-8 text: {error.reason} at byte "
                          f"{error.start})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not a readable JSON record (arrays or objects nested deeper than the "
+                         f"parser's limit of about {sys.getrecursionlimit()} levels)") from None
+    except ValueError as error:  # e.g. an integer of more digits than int() converts
+        raise ValueError(f"{path}: not a readable JSON record ({error})") from None
 
 
 def format_cell(value: Any) -> str:
@@ -84,7 +93,20 @@ def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+PLY_MARK = b"comment written by ssd_jax\n"  # the header line by which export_mesh's files are known
+PLY_HEADER_BYTES = 4096  # how much of a file written_by_export_mesh reads
+
+
 def export_mesh(mesh, path: str | os.PathLike) -> Path:
-    """Writes a ``trimesh.Trimesh`` (or point cloud) as binary PLY, atomically; returns the path."""
-    data = mesh.export(file_type="ply")
+    """Writes a ``trimesh.Trimesh`` (or point cloud) as binary PLY with ``PLY_MARK`` in its header,
+    atomically; returns the path."""
+    magic, format_line, body = mesh.export(file_type="ply").split(b"\n", 2)
+    data = b"\n".join((magic, format_line, PLY_MARK + body))
     return write_atomically(path, lambda stream: stream.write(data))
+
+
+def written_by_export_mesh(path: str | os.PathLike) -> bool:
+    """Whether the file at ``path`` is a PLY whose header holds ``PLY_MARK`` (one ``export_mesh`` wrote)."""
+    with open(path, "rb") as stream:
+        head = stream.read(PLY_HEADER_BYTES)
+    return head.startswith(b"ply\n") and PLY_MARK in head.split(b"end_header", 1)[0]

@@ -3,6 +3,7 @@ answer with a remembered training surface keep it (the ``nearest`` lookup, SSD's
 
     points, normals = kept_surface(scene, count=10_000, seed=0)   # (count, 3) float32 each
     rows = kept_rows(scenes, count=10_000, seed=0)    # every scene's ids and kept points, stacked
+    arrays = read_arrays(path, KEPT_ROW_FIELDS)       # such rows read back from an .npz, checked
 
 The draw depends on (seed, object id, deform id) only, so two methods keeping the same scene with
 the same seed keep the same points.
@@ -15,9 +16,16 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ssd_jax.data.checked_npz import INTEGER, REAL, ArraySpec
 from ssd_jax.data.scene import Scene
 
 NOMINAL = -1  # deform id of a nominal scene in kept rows
+KEPT_ROW_FIELDS = {  # kept_rows' arrays as a file must hold them (ssd_jax.data.checked_npz.read_arrays)
+    "object_id": ArraySpec(INTEGER, ("n",), minimum=0),
+    "deform_id": ArraySpec(INTEGER, ("n",), minimum=NOMINAL),
+    "surface": ArraySpec(REAL, ("n", "P", 3)),
+    "normals": ArraySpec(REAL, ("n", "P", 3)),
+}
 
 
 def kept_surface(scene: Scene, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

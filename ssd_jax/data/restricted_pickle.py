@@ -15,6 +15,12 @@ out-of-band buffers) is refused before it runs.
 Limits, each refused with a ``DataError`` naming the file and the byte offset:
 
 - nesting deeper than ``max_depth`` containers;
+- more than ``max_stack`` values and marks on the stack at once: a file of
+  one-byte opcodes that each push a value (8 MB of EMPTY_LIST) is refused
+  after ``max_stack`` of them, in time and memory bounded by the limit, not
+  by the file;
+- more than ``max_memo`` memo entries, so memoizing and popping values
+  cannot keep a value alive per few bytes of file either;
 - ``max_weight``: the size the data would have if every memo reference were a
   copy (1 per number, 1 + length per string or bytes, 1 + the sum of the parts
   per container or REDUCE result, what ``persistent_load`` reports for a
@@ -85,6 +91,8 @@ class RestrictedUnpickler:
       refusal: what -> the DataError for refused content ("a global 'os.system'", ...).
       max_depth: the deepest nesting of containers allowed.
       max_weight: the largest weight of any value (module docstring).
+      max_stack: the most values and marks on the stack at once.
+      max_memo: the most memo entries.
       persistent_load: pid -> (value, weight); None refuses persistent ids.
       build: (value, state) -> the value after BUILD; None refuses BUILD.
     """
@@ -96,6 +104,8 @@ class RestrictedUnpickler:
         refusal: Callable[[str], DataError],
         max_depth: int,
         max_weight: int,
+        max_stack: int,
+        max_memo: int,
         persistent_load: Callable[[Any], tuple[Any, int]] | None = None,
         build: Callable[[Any, Any], Any] | None = None,
     ):
@@ -104,6 +114,8 @@ class RestrictedUnpickler:
         self._refusal = refusal
         self._max_depth = max_depth
         self._max_weight = max_weight
+        self._max_stack = max_stack
+        self._max_memo = max_memo
         self._persistent_load = persistent_load
         self._build = build
         self._handlers = {
@@ -121,7 +133,7 @@ class RestrictedUnpickler:
             "APPENDS": lambda _: self._extend(self._pop_mark(), "list"),
             "SETITEM": lambda _: self._extend(self._pop_many(2), "dict"),
             "SETITEMS": lambda _: self._extend(self._pop_mark(), "dict"),
-            "MEMOIZE": lambda _: self._memo.__setitem__(len(self._memo), self._top()),
+            "MEMOIZE": lambda _: self._memoize(len(self._memo)),
             "GLOBAL": lambda arg: self._push_global(*arg.split(" ", 1)),
             "STACK_GLOBAL": self._stack_global, "REDUCE": self._reduce, "BUILD": self._build_op,
             "BINPERSID": lambda _: self._persistent(self._pop()), "PERSID": self._persid_text,
@@ -153,7 +165,7 @@ class RestrictedUnpickler:
         elif name in CONSTANT_OPCODES:
             self._push(_Slot(CONSTANT_OPCODES[name], "leaf", 0, 1))
         elif name in PUT_OPCODES:
-            self._memo[arg] = self._top()
+            self._memoize(arg)
         elif name in GET_OPCODES:
             if arg not in self._memo:
                 raise self._malformed(f"memo entry {arg} read before it was written")
@@ -166,12 +178,25 @@ class RestrictedUnpickler:
     def _malformed(self, reason: str) -> DataError:
         return DataError(f"{self._path}: not a readable pickle (at byte {self._position}: {reason})")
 
+    def _memoize(self, index: int) -> None:
+        if index not in self._memo and len(self._memo) >= self._max_memo:
+            raise DataError(f"{self._path}: more than {self._max_memo} memo entries, the limit for this file "
+                            f"(at byte {self._position})")
+        self._memo[index] = self._top()
+
     # stack
     def _floor(self) -> int:
         return self._marks[-1] if self._marks else 0
 
+    def _check_room(self) -> None:
+        """Refuses one more value or mark where the stack already holds ``max_stack``."""
+        if len(self._stack) + len(self._marks) >= self._max_stack:
+            raise DataError(f"{self._path}: more than {self._max_stack} values on the pickle's stack at once, "
+                            f"the limit for this file (at byte {self._position})")
+
     def _push(self, slot: _Slot) -> None:
         self._check_limits(slot)
+        self._check_room()
         self._stack.append(slot)
 
     def _check_limits(self, slot: _Slot) -> None:
@@ -212,6 +237,7 @@ class RestrictedUnpickler:
         return items
 
     def _mark(self, _) -> None:
+        self._check_room()
         self._marks.append(len(self._stack))
 
     def _pop_op(self, _) -> None:
@@ -247,6 +273,7 @@ class RestrictedUnpickler:
             None, kind, 1 + max((i.depth for i in items), default=0), 1 + sum(i.weight for i in items)
         )
         self._check_limits(slot)
+        self._check_room()
         if kind == "tuple":
             slot.value = tuple(i.value for i in items)
         elif kind == "list":

@@ -15,7 +15,9 @@ metres: metres = normalised * scale). Field shapes (DESIGN.md, "Scene"):
     closest (M, 3)  closest surface point of each query point
     surface (S, 3)  dense ground-truth surface cloud for evaluation
     contact (C, 3)  contact-patch points, C = 0 for a nominal scene
-    force   (3,)    reaction force, zero for a nominal scene
+    force   (3,)    reaction force in newtons, zero for a nominal scene, |force| at most
+                    MAX_FORCE_NEWTONS (1e6 N: a contact force of a tonne is ~1e4 N, a
+                    larger one is a unit mistake or a damaged file)
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 
 POINT_FIELDS = ("points", "sdf", "normals", "closest")
 ARRAY_FIELDS = ("points", "sdf", "normals", "closest", "surface", "contact", "force")
+MAX_FORCE_NEWTONS = 1e6
 
 
 class DataError(ValueError):
@@ -43,7 +46,8 @@ def scene_label(object_id: int, deform_id: int | None) -> str:
 def _as_float32(label: str, name: str, value, shape: tuple) -> np.ndarray:
     """Converts ``value`` to float32 and checks its shape (None = any length) and finiteness."""
     try:
-        array = np.asarray(value, dtype=np.float32)
+        with np.errstate(over="ignore"):  # a value beyond float32 becomes inf, refused below
+            array = np.asarray(value, dtype=np.float32)
     except (TypeError, ValueError) as error:
         raise DataError(f"{label}: field '{name}' is not numeric: {error}") from None
     wrong_rank = array.ndim != len(shape)
@@ -56,6 +60,15 @@ def _as_float32(label: str, name: str, value, shape: tuple) -> np.ndarray:
         bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
         raise DataError(f"{label}: field '{name}' holds {bad} NaN/inf value(s)")
     return array
+
+
+def check_force(label: str, force: np.ndarray) -> None:
+    """Refuses a (3,) finite force whose magnitude exceeds ``MAX_FORCE_NEWTONS``."""
+    magnitude = float(np.linalg.norm(force.astype(np.float64)))
+    if magnitude > MAX_FORCE_NEWTONS:
+        values = ", ".join(f"{v:.4g}" for v in force.tolist())
+        raise DataError(f"{label}: field 'force' is ({values}), |force| {magnitude:.4g} N, more than "
+                        f"{MAX_FORCE_NEWTONS:.0e} N")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -101,6 +114,7 @@ class Scene:
         set_field("surface", _as_float32(label, "surface", self.surface, (None, 3)))
         set_field("contact", _as_float32(label, "contact", self.contact, (None, 3)))
         set_field("force", _as_float32(label, "force", self.force, (3,)))
+        check_force(label, self.force)
         try:
             scale = float(self.scale)
         except (TypeError, ValueError):

@@ -28,6 +28,14 @@ legacy stream inside each pickled tensor storage are parsed by this module with
 the same interpreter. Limits:
 
 - nesting: at most ``MAX_DEPTH`` (32) containers deep (VIRDO's layout needs 7);
+- the stack: at most ``MAX_STACK`` (16,384) values and marks at once. pickle
+  adds dict items in batches of ``PICKLE_BATCH`` (1,000) pairs, so while the
+  layout's four nested dicts are written each holds at most a batch, its
+  mark and itself on the stack (4 x 2,002), and a tensor being rebuilt a few
+  more;
+- the memo: each entry is charged ``MEMO_ENTRY_WEIGHT`` (64) against the
+  expansion limit below; the layout's files memoize a few values per tensor
+  and stay far below it;
 - expansion: every value, with each memo reference counted as a copy, at most
   ``MAX_EXPANSION`` (4) times the file size plus ``EXPANSION_ALLOWANCE`` (1 MiB);
   the layout's own files reach 1x (2x when ``train`` and ``test`` share scenes);
@@ -82,6 +90,10 @@ TORCH_LEGACY_PROTOCOL = 1001  # second record of a legacy torch.save file
 INSTALL_HINT = "pip install -e '.[virdo]'"
 
 MAX_DEPTH = 32
+PICKLE_BATCH = 1000  # items per APPENDS / SETITEMS as pickle writes them
+LAYOUT_DICTS = 4  # data[split][object][deformation][field]
+MAX_STACK = 1 << 14  # twice LAYOUT_DICTS * (2 * PICKLE_BATCH + 2): a batch of pairs, its mark and its dict per level
+MEMO_ENTRY_WEIGHT = 64
 MAX_EXPANSION = 4
 EXPANSION_ALLOWANCE = 1 << 20
 MAX_TENSOR_DIMS = 8
@@ -173,6 +185,7 @@ class _TensorFileReader:
         self._torch = torch
         self._size = path.stat().st_size
         self._max_weight = MAX_EXPANSION * self._size + EXPANSION_ALLOWANCE
+        self._max_memo = self._max_weight // MEMO_ENTRY_WEIGHT
         storage_types = {
             ("torch", name): _StorageType(name, getattr(torch, dtype)) for name, dtype in STORAGE_DTYPES.items()
         }
@@ -211,7 +224,7 @@ class _TensorFileReader:
             return table[(module, name)]
 
         return RestrictedUnpickler(
-            self._path, find_global, self.refusal, MAX_DEPTH, self._max_weight,
+            self._path, find_global, self.refusal, MAX_DEPTH, self._max_weight, MAX_STACK, self._max_memo,
             persistent_load=persistent_load, build=self._build_dtype,
         ).load(stream)
 

@@ -1,8 +1,8 @@
-"""Hostile and careless files for the two readers (issue 16, cases 5 and 7): each one a clean DataError.
+"""Hostile and careless files for the two dataset readers (VIRDO pickle, native .npz): each one a clean
+DataError.
 
 Every test builds its file in a tmp dir, asserts the message names the file and
-what is wrong, that the refusal is fast where the old reader was slow, and that
-the file is left as it was.
+what is wrong, that the refusal is fast, and that the file is left as it was.
 """
 
 import collections
@@ -41,7 +41,7 @@ def assert_refused(path, message: str, seconds: float = FAST_SECONDS) -> DataErr
     return error.value
 
 
-# VIRDO pickle (case 5)
+# VIRDO pickle
 
 
 def tensor_scene(coords, gt, normals) -> dict:
@@ -265,7 +265,7 @@ def test_torch_save_zip_of_small_records_unpacking_to_many_storages_is_refused(t
     assert_refused(path, f"storage records unpack to more than {limit} bytes")
 
 
-# npz (case 7)
+# npz
 
 
 def rewrite_npz(source, target, change):
