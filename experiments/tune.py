@@ -1,33 +1,52 @@
-"""Choosing SSD's settings honestly: train on a split's training set minus validation scenes carved
-out of it by the split's own rule (``ssd_jax.data.splits.validation``), score the validation scenes.
+"""Choosing settings honestly: train on a split's training set minus validation scenes carved out of
+it by the split's own rule (``ssd_jax.data.splits.validation``), score the validation scenes.
 
     python -m experiments.tune --split highest [--set lr_networks=1e-3 --set epochs=300 ...]
                                [--name NAME] [--preset cpu] [--data PATH] [--out DIR] [--seed N]
+    python -m experiments.tune --method nearest [--split S] [--preset cpu] [--data PATH] [--out DIR]
 
-``--split`` is a Table II split (random, lowest, highest, direction), ``known``,
-or ``k0``..``k4`` (Table III with the paper's target). ``--set`` overrides any
-field of the preset's ``SSDConfig``. Each call appends one row (settings,
-validation Chamfer x 1e3, F-score, normal consistency, the nominal training
-scenes' Chamfer, training seconds) to ``<out>/<split>/ablation.jsonl`` and
-rewrites ``<out>/<split>/ablation.md`` from every row. Test scenes are never
-built, trained on or scored here. Default out: ``results/tune``.
+SSD (the default ``--method``): ``--split`` is a Table II split (random, lowest,
+highest, direction), ``known``, or ``k0``..``k4`` (Table III with the paper's
+target). ``--set`` overrides any field of the preset's ``SSDConfig``. Each call
+appends one row (settings, validation Chamfer x 1e3, F-score, normal
+consistency, the nominal training scenes' Chamfer, training seconds) to
+``<out>/<split>/ablation.jsonl`` and rewrites ``<out>/<split>/ablation.md``
+from every row.
+
+The ``nearest`` lookup: every rule of ``nearest_rules`` (the contact
+centroid's weight, raw or standardised features, nominal scenes in the pool
+or not) answers the validation scenes of each Table II split (or of
+``--split`` alone), from records of the carved training set. The rule of
+lowest geometric mean over the splits of the validation Chamfer x 1e3 is the
+one chosen; ``<out>/nearest/validation.json`` and ``validation.md`` hold every
+rule's numbers. Test scenes are never built, trained on or scored here.
+Default out: ``results/tune``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
+import math
 import time
 from pathlib import Path
 
 from experiments import cli, common, force_gen, object_gen, tables
-from ssd_jax import methods, scoring
+from ssd_jax import methods, provenance, retrieval, scoring, sim
 from ssd_jax.data import splits
-from ssd_jax.io import markdown_table, write_text
+from ssd_jax.data.splits import Split
+from ssd_jax.io import markdown_table, write_json, write_text
+from ssd_jax.methods import SurfacePoints
+from ssd_jax.nearest import configs as nearest_configs
+from ssd_jax.retrieval import FeatureRule
 from ssd_jax.ssd import configs
 
 ABLATION_FILE = "ablation.jsonl"
+NEAREST_DIR = "nearest"
+NEAREST_FILE = "validation.json"
+CONTACT_WEIGHTS = (0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # the contact centroid's, tried
 
 
 def parse_override(text: str) -> tuple[str, object]:
@@ -115,10 +134,78 @@ def ablation_table(path: Path) -> str:
             "set's nominal shapes (Table I's nominal cell).\n\n" + markdown_table(header, body))
 
 
+def nearest_rules() -> list[FeatureRule]:
+    """Every lookup rule tried: each contact weight, on raw and on standardised features, with and
+    without the nominal scenes in the pool."""
+    return [FeatureRule(weight, standardised, nominal) for standardised, nominal, weight
+            in itertools.product((False, True), (True, False), CONTACT_WEIGHTS)]
+
+
+def validation_means(carved: Split, config, rules: list[FeatureRule], eval_points: int) -> list[float]:
+    """Each rule's mean validation Chamfer x 1e3: the validation scenes (``carved.test``) answered
+    from records of ``carved.train`` (``config``: a NearestConfig), every (scene, answer) scored once."""
+    records = retrieval.build_records(carved.train, config.surface_points, config.seed)
+    scored: dict[tuple, float] = {}
+
+    def chamfer(scene, row: int) -> float:
+        if (scene.key, row) not in scored:
+            answer = SurfacePoints(records.surface[row], records.normals[row])
+            scored[scene.key, row] = scoring.chamfer_x1e3(answer, scene, eval_points, scoring.EVAL_SEED)
+        return scored[scene.key, row]
+
+    return [sum(chamfer(s, retrieval.nearest_by_features(records, s.object_id, s.force, s.contact, rule))
+                for s in carved.test) / len(carved.test) for rule in rules]
+
+
+def geometric_mean(values: list[float]) -> float:
+    return math.exp(sum(math.log(v) for v in values) / len(values))
+
+
+def run_nearest(args: argparse.Namespace) -> dict:
+    """Scores every lookup rule on the validation scenes of each split; returns the document written."""
+    settings = common.settings_from_args(args)
+    dataset = common.load_dataset(settings.data_path)
+    config = nearest_configs.preset(settings.preset.name, seed=settings.seed)
+    names = (args.split,) if args.split else force_gen.SPLITS
+    rules, per_split, sizes = nearest_rules(), {}, {}
+    for name in names:
+        options = force_gen.split_options(name, settings)
+        split = common.make_split(name, dataset, **options)
+        carved = splits.validation(name, split.train, **{**options, "num_withheld": settings.preset.num_withheld})
+        per_split[name] = validation_means(carved, config, rules, settings.preset.eval_points)
+        sizes[name] = {"num_train_scenes": len(carved.train), "num_validation_scenes": len(carved.test)}
+    rows = [{"rule": dataclasses.asdict(rule), "validation_cd": {n: per_split[n][i] for n in names},
+             "geometric_mean": geometric_mean([per_split[n][i] for n in names])} for i, rule in enumerate(rules)]
+    document = {"experiment": "tune_nearest", "preset": settings.preset.name, "seed": settings.seed,
+                "data": sim.portable_data_path(settings.data_path), "eval_points": settings.preset.eval_points,
+                "splits": sizes, "rules": rows, "chosen": min(rows, key=lambda row: row["geometric_mean"]),
+                "provenance": provenance.provenance(("experiments.tune", methods.REGISTRY["nearest"]))}
+    out_dir = Path(args.out) / NEAREST_DIR
+    write_json(document, out_dir / NEAREST_FILE)
+    write_text(nearest_table(document), out_dir / "validation.md")
+    return document
+
+
+def nearest_table(document: dict) -> str:
+    """Markdown of every rule's validation Chamfer x 1e3 per split, the chosen rule first."""
+    names = list(document["splits"])
+    ordered = sorted(document["rules"], key=lambda row: row["geometric_mean"])
+    body = [[row["rule"]["contact_weight"], "standardised" if row["rule"]["standardised"] else "raw",
+             "yes" if row["rule"]["nominal_in_pool"] else "no", *(f"{row['validation_cd'][n]:.4g}" for n in names),
+             f"{row['geometric_mean']:.4g}"] for row in ordered]
+    sizes = ", ".join(f"{n} {s['num_validation_scenes']} (trained on {s['num_train_scenes']})"
+                      for n, s in document["splits"].items())
+    return ("# The nearest lookup's rule on validation scenes\n\n"
+            "Validation scenes carved out of each split's training set by its own rule "
+            f"(`ssd_jax.data.splits.validation`): {sizes}; test scenes are never used. Chamfer x 1e3 means "
+            f"({document['eval_points']} samples per answer), best rule first.\n\n"
+            + markdown_table(["contact weight", "features", "nominal in pool", *names, "geometric mean"], body))
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m experiments.tune", description=__doc__.splitlines()[0])
-    parser.add_argument("--split", default="highest",
-                        help="random, lowest, highest, direction, known or k0..k4 (default highest)")
+    parser.add_argument("--split", default=None, help="random, lowest, highest, direction, known or k0..k4 "
+                        "(default: highest for SSD, the four Table II splits for nearest)")
     parser.add_argument("--set", action="append", type=parse_override, default=[], metavar="FIELD=VALUE",
                         help="override an SSDConfig field of the preset")
     parser.add_argument("--name", help="the row's name (default: the overrides)")
@@ -126,6 +213,17 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = common.RESULTS_ROOT / "tune"
+    if args.method == "nearest":
+        if args.split not in (None, *force_gen.SPLITS):
+            parser.error(f"--method nearest: --split must be one of {', '.join(force_gen.SPLITS)}")
+        document = run_nearest(args)
+        chosen = document["chosen"]
+        print(f"nearest: chosen {chosen['rule']}, validation CD x1e3 "
+              + ", ".join(f"{n} {v:.4g}" for n, v in chosen["validation_cd"].items()))
+        return document
+    if args.method != "ssd":
+        parser.error(f"--method {args.method}: tuning is for ssd and nearest")
+    args.split = args.split or "highest"
     row = run(args)
     v = row["validation"]
     print(f"{row['name']}: validation CD x1e3 {v['cd_mean']:.4g} ± {v['cd_std']:.4g}, "

@@ -20,6 +20,13 @@ exports
                                                 state estimation: the whole shape from observed
                                                 surface points (N, 3) and the measured force,
                                                 the contact unknown
+    ESTIMATE_STRATEGIES: dict[str, str]         optional: the named ways ``estimate`` can answer,
+                                                name -> description, the first the default;
+                                                ``estimate(..., strategy=name)`` picks one, and
+                                                the state-estimation table shows one row each
+    adapt(model, nominal_scene, deformed_scenes) -> TrainedModel
+                                                optional: a new object's code fitted with the
+                                                networks frozen (SSD, VIRDO)
 
 A scene the method cannot reconstruct yields a ``ReconstructionFailure``
 with the reason, so that the harness counts it instead of dropping it; a

@@ -6,12 +6,13 @@
     meshes = reconstruct(model, test.scenes)              # one watertight mesh per scene
     mesh = render(model, object_id, contact, force)
     answer = estimate(model, object_id, force, observed)  # contact unknown: from observed points
+    answer = estimate(model, object_id, force, observed, strategy="template")  # ESTIMATE_STRATEGIES
     model = adapt(model, nominal_scene, deformed_scenes)  # a new object, the networks frozen
 
 Modules: ``config`` (SSDConfig and presets), ``model`` (the networks),
 ``loss`` (the objective), ``train`` (the run on disk), ``reconstruct`` (the
-template and its rendering), ``memory`` (the training scenes a run keeps for ``estimate``),
-``estimate`` (the shape from a partial point cloud), ``adapt`` (a new object's code fitted to
+template and its rendering), ``estimate`` (the shape from a partial point cloud, with or without
+the training scenes the run keeps: ``ssd_jax.retrieval``), ``adapt`` (a new object's code fitted to
 its scenes).
 """
 
@@ -24,6 +25,7 @@ from ssd_jax.methods import TrainedModel
 from ssd_jax.ssd import config as configs
 from ssd_jax.ssd.adapt import adapt
 from ssd_jax.ssd.config import SSDConfig
+from ssd_jax.ssd.estimate import STRATEGIES as ESTIMATE_STRATEGIES
 from ssd_jax.ssd.estimate import estimate
 from ssd_jax.ssd.reconstruct import reconstruct, render
 from ssd_jax.ssd.train import load_run, train_ssd, trained_model
@@ -56,4 +58,5 @@ def load(run_dir: str | Path) -> TrainedModel:
     return trained_model(load_run(run_dir))
 
 
-__all__ = ["PRESETS", "SSDConfig", "adapt", "configs", "estimate", "fit", "load", "reconstruct", "render"]
+__all__ = ["ESTIMATE_STRATEGIES", "PRESETS", "SSDConfig", "adapt", "configs", "estimate", "fit", "load",
+           "reconstruct", "render"]

@@ -13,7 +13,7 @@ encoder, Psi and OD) over the same scenes, at a small rate (alpha's own rate
 fitted together in one loop, one compilation instead of two). The nominal scene's contact
 patch follows training's rule (``train.trivial_contacts``) at the trained
 patches' size. The adapted model renders the new object like any trained
-one, and where the run keeps a scene memory (``ssd_jax.ssd.memory``) the new
+one, and where the run keeps scene records (``ssd_jax.retrieval``) the new
 object's scenes join it, so that ``estimate`` starts from them too; its
 ``train_seconds`` is the adaptation's wall time.
 """
@@ -28,14 +28,13 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
-from ssd_jax import training
+from ssd_jax import retrieval, training
 from ssd_jax.data import Dataset, Scene
 from ssd_jax.methods import TrainedModel, check_new_object
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.config import SSDConfig
-from ssd_jax.ssd.memory import build_memory, joined
 from ssd_jax.ssd.reconstruct import template_of
-from ssd_jax.ssd.train import batch_loss, check_training_set, scene_arrays, trivial_contacts
+from ssd_jax.ssd.train import batch_loss, check_training_set, scene_arrays, scene_records, trivial_contacts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +135,7 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
     jax.block_until_ready(params)
     memory = model.extras.get("scene_memory")
     if memory is not None:
-        memory = joined(memory, build_memory(dataset, patches, model.config))
+        memory = retrieval.joined(memory, scene_records(dataset, patches, model.config))
     return dataclasses.replace(
         model, params=params, num_params=ssd_model.count_params(params)["total"],
         train_seconds=time.perf_counter() - started, epochs=0,

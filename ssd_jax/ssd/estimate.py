@@ -12,14 +12,13 @@ many points around random centres on its nominal surface (the rendered
 template at zero force), so that every candidate is the code of a real
 contact set.
 
-Anchored (the default, where the run has a scene memory with a scene of the
-object: ``ssd_jax.ssd.memory``). The answer starts from a training scene of
-the object, the anchor A with its own code z_A: of the scenes whose kept
-surface fits the observations (one-way Chamfer, the ``nearest`` lookup's
-rule) within ``anchor_fit_tolerance`` of the best fit, the one whose force is
-nearest the measured one (with a quarter of a thin part seen, scenes bent
-either way fit it alike). Each of its points x moves by SSD's predicted
-change of shape:
+Two named strategies (``STRATEGIES``; ``estimate(..., strategy=name)``):
+
+``anchored`` (the default) starts from a retrieved training scene of the
+object, the anchor A with its own code z_A: the scene of the run's records
+(``ssd_jax.retrieval.best_fit``) whose kept surface fits the observations
+best, the measured force breaking near-ties within ``anchor_fit_tolerance``.
+Each of its points x moves by SSD's predicted change of shape:
 
     x' = x + OD(x; alpha, z) - OD(x; alpha, z_A)
 
@@ -33,24 +32,21 @@ over a fixed draw of the observations o and of ``anchor_points`` anchor
 points (N: the number of observations, so that the fewer are seen the more
 the move is held back, as a sum over observations against one prior term
 would). Besides the patches, the anchor's own contact code under the
-measured force and z_A itself (no move: the lookup's answer) are candidates.
+measured force and z_A itself (no move: the retrieval's answer) are candidates.
 The answer is the anchor's moved points with its normals (``SurfacePoints``).
+A run without records, or an object they have no scene of, is answered as
+``template`` answers it.
 
-Template only (a run without a memory, an object it has no scene of, or
-``anchored=False``): the loss is that observed points lie on the surface, so
-they are fixed points of the closest-point field, mean ||OD(p; alpha, z)||^2
-over the observations; the candidate of lowest loss wins (optionally the
-``refine_top`` best are refined by ``refine_iterations`` Adam steps on c),
-and the template displaced under it is the answer, a watertight mesh.
+``template`` retrieves nothing: the loss is that observed points lie on the
+surface, so they are fixed points of the closest-point field, mean
+||OD(p; alpha, z)||^2 over the observations; the candidate of lowest loss wins
+(optionally the ``refine_top`` best are refined by ``refine_iterations`` Adam
+steps on c), and the template displaced under it is the answer, a watertight mesh.
 
-The settings were chosen on training scenes of the ``random`` split
-(docs/results/state_estimation.md): the anchored estimate's tolerance and
-weight on 24 training scenes, each anchored on the others; the template search's on
-camera and occluded visibility, where the gradient refinement lowered the
-loss but not the Chamfer distance (with a quarter of the surface seen it
-overfits the seen part), so it is off.
+How the settings were chosen, on training scenes only: docs/results/state_estimation.md.
 
-    answer = estimate(model, object_id, force, observed)   # SurfacePoints, a mesh or a ReconstructionFailure
+    answer = estimate(model, object_id, force, observed)                      # anchored
+    answer = estimate(model, object_id, force, observed, strategy="template")  # a mesh
 """
 
 from __future__ import annotations
@@ -65,11 +61,11 @@ import optax
 import trimesh
 from scipy.spatial import cKDTree
 
-from ssd_jax import chamfer, layers
+from ssd_jax import chamfer, layers, retrieval
 from ssd_jax.data.partial import checked_observation
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints, TrainedModel
+from ssd_jax.retrieval import SceneRecords
 from ssd_jax.ssd import model as ssd_model
-from ssd_jax.ssd.memory import SceneMemory
 from ssd_jax.ssd.reconstruct import nominal_contact, subsample_contact, template_of, to_mesh
 
 
@@ -82,10 +78,9 @@ class EstimateConfig:
     refine_top: int = 4  # candidates refined together
     learning_rate: float = 1e-2  # Adam's rate of the refinement
     observed_points: int = 256  # observations drawn (with replacement) into the loss
-    anchored: bool = True  # start from the best-fitting scene of the run's memory, where it has one
     anchor_points: int = 2000  # the anchor's points in the anchored criterion
-    anchor_observed_points: int = 2048  # observations drawn to pick the anchor (the lookup's count)
-    anchor_fit_tolerance: float = 0.05  # anchors fitting within this (relative) of the best: nearest force wins
+    anchor_observed_points: int = retrieval.OBSERVED_POINTS  # observations drawn to pick the anchor
+    anchor_fit_tolerance: float = retrieval.FIT_TOLERANCE  # fits within this (relative) of the best: nearest force
     deformation_weight: float = 0.003  # the anchored criterion's weight on the move, per 10,000 observations
     seed: int = 0  # the patch centres', the observations' and the anchor points' draws
 
@@ -105,6 +100,10 @@ class EstimateConfig:
 
 
 PRIOR_OBSERVATIONS = 10_000  # the observation count at which the move's weight is deformation_weight
+STRATEGIES = {
+    "anchored": "retrieval (the best-fitting training scene, force tie-break) moved by SSD's change of shape",
+    "template": "SSD's template under the searched contact code; no retrieval",
+}
 
 
 def force_code_from_contact_code(params: dict, codes: jax.Array, force: jax.Array) -> jax.Array:
@@ -205,15 +204,16 @@ def candidate_patches(nominal_patch: np.ndarray, surface: np.ndarray, count: int
     return np.concatenate([nominal_patch[None], surface[index]]).astype(np.float32)
 
 
-def estimate(model: TrainedModel, object_id: int, force, observed, config: EstimateConfig = EstimateConfig()
-             ) -> SurfacePoints | trimesh.Trimesh | ReconstructionFailure:
-    """The whole shape of ``object_id`` under the measured ``force`` (3,) from ``observed`` (N, 3) points:
-    the moved anchor's points where the run's memory has a scene of the object (and
-    ``config.anchored``), else the displaced template.
+def estimate(model: TrainedModel, object_id: int, force, observed, strategy: str = "anchored",
+             config: EstimateConfig = EstimateConfig()) -> SurfacePoints | trimesh.Trimesh | ReconstructionFailure:
+    """The whole shape of ``object_id`` under the measured ``force`` (3,) from ``observed`` (N, 3) points,
+    by the named strategy (``STRATEGIES``, the module docstring).
 
-    Raises ValueError for a malformed force or cloud; an object without a
+    Raises ValueError for a malformed force or cloud or an unknown strategy; an object without a
     trained code or nominal patch, or a non-finite result, is a ReconstructionFailure.
     """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown SSD estimate strategy {strategy!r}; choose from {', '.join(STRATEGIES)}")
     force, observed = checked_observation(force, observed)
     if object_id not in model.extras["trained_objects"]:
         trained = ", ".join(map(str, sorted(model.extras["trained_objects"])))
@@ -230,13 +230,12 @@ def estimate(model: TrainedModel, object_id: int, force, observed, config: Estim
     patches = jnp.asarray(candidate_patches(nominal_patch, nominal_surface, config.candidates, config.seed))
     draw = np.random.default_rng(config.seed).integers(0, len(observed), config.observed_points)
     observed_draw, force_j, object_j = jnp.asarray(observed[draw]), jnp.asarray(force), jnp.int32(object_id)
-    memory: SceneMemory | None = model.extras.get("scene_memory")
-    if config.anchored and memory is not None:
-        pick_draw = observed[np.random.default_rng(config.seed).integers(0, len(observed),
-                                                                         config.anchor_observed_points)]
-        anchor = memory.best_fitting_row(object_id, pick_draw, force, config.anchor_fit_tolerance)
+    records: SceneRecords | None = model.extras.get("scene_memory")
+    if strategy == "anchored" and records is not None:
+        anchor = retrieval.best_fit(records, object_id, observed, force, config.anchor_fit_tolerance,
+                                    config.anchor_observed_points, config.seed)
         if anchor is not None:
-            return anchored_answer(params, memory, anchor, object_j, force_j, observed_draw, len(observed),
+            return anchored_answer(params, records, anchor, object_j, force_j, observed_draw, len(observed),
                                    _jitted_contact_codes(params, patches), config)
     losses, codes = candidate_losses(params, object_j, force_j, observed_draw, patches)
     order = np.argsort(np.where(np.isfinite(losses), np.asarray(losses), np.inf))
@@ -250,17 +249,17 @@ def estimate(model: TrainedModel, object_id: int, force, observed, config: Estim
     return to_mesh(vertices, template)
 
 
-def anchored_answer(params: dict, memory: SceneMemory, anchor: int, object_id: jax.Array, force: jax.Array,
+def anchored_answer(params: dict, records: SceneRecords, anchor: int, object_id: jax.Array, force: jax.Array,
                     observed_draw: jax.Array, num_observed: int, patch_codes: jax.Array,
                     config: EstimateConfig) -> SurfacePoints | ReconstructionFailure:
     """The anchor's points moved under the candidate force code of lowest anchored criterion (the
     module docstring); ``patch_codes`` (K, c) are the candidate patches' contact codes."""
-    anchor_z, anchor_contact_code = anchor_codes(params, jnp.asarray(memory.contact[anchor]),
-                                                 jnp.asarray(memory.contact_mask[anchor]),
-                                                 jnp.asarray(memory.force[anchor]))
+    anchor_z, anchor_contact_code = anchor_codes(params, jnp.asarray(records.contact[anchor]),
+                                                 jnp.asarray(records.contact_mask[anchor]),
+                                                 jnp.asarray(records.force[anchor]))
     contact_codes_tried = jnp.concatenate([patch_codes, anchor_contact_code[None]])
     codes = jnp.concatenate([force_code_from_contact_code(params, contact_codes_tried, force), anchor_z[None]])
-    surface = jnp.asarray(memory.surface[anchor])
+    surface = jnp.asarray(records.surface[anchor])
     subset = np.random.default_rng(config.seed).choice(len(surface), min(config.anchor_points, len(surface)),
                                                         replace=False)
     move_weight = jnp.float32(config.deformation_weight * PRIOR_OBSERVATIONS / num_observed)
@@ -270,4 +269,4 @@ def anchored_answer(params: dict, memory: SceneMemory, anchor: int, object_id: j
     points = np.asarray(_jitted_move_anchor(params, object_id, codes[best][None], anchor_z, surface)[0])
     if not np.all(np.isfinite(points)):
         return ReconstructionFailure(int(object_id), None, "non-finite moved anchor points")
-    return SurfacePoints(points, memory.normals[anchor])
+    return SurfacePoints(points, records.normals[anchor])

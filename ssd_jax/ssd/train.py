@@ -4,12 +4,13 @@ A run directory holds (besides ``ssd_jax.training``'s ``config.json``,
 ``checkpoints/`` and ``log.jsonl``) ``trivial_contacts.npz``: the contact patch
 of each object's nominal scene (the trivial deformation, zero force at a random
 contact location: the paper, Sec. V-B), needed again to render nominal shapes;
-and ``scene_memory.npz``, the training scenes' kept surfaces with their contacts
-and forces (``ssd_jax.ssd.memory``), which the anchored state estimate starts from.
+and the training scenes' records (``ssd_jax.retrieval``: kept surfaces, with the
+contact sets the force encoder saw and the forces), which the anchored state
+estimate starts from.
 
     run = train_ssd(dataset, run_dir, config)           # resumes a run found there
     run = train_ssd(dataset, run_dir, config, devices=4)  # data-parallel on 4 local devices
-    run = load_run(run_dir)                             # params + config + patches + memory
+    run = load_run(run_dir)                             # params + config + patches + records
 
 Data parallelism (``ssd_jax.training``'s mesh). On one device nothing
 changes. On several, each step's ``batch_size`` scenes are split among the
@@ -48,15 +49,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ssd_jax import training
+from ssd_jax import retrieval, training
 from ssd_jax.data import DataError, Dataset
+from ssd_jax.data.checked_npz import OBJECT_ID_NAME, REAL, ArraySpec, read_arrays
 from ssd_jax.data.packing import pad_contacts, pad_rows
 from ssd_jax.io import write_atomically
 from ssd_jax.methods import TrainedModel
+from ssd_jax.retrieval import SceneRecords
+from ssd_jax.scoring import EVAL_SURFACE_POINTS
 from ssd_jax.ssd import loss as ssd_loss
 from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig, from_dict
-from ssd_jax.ssd.memory import SceneMemory, build_memory, load_memory, save_memory
 from ssd_jax.ssd.reconstruct import contact_points, template_of
 
 TRIVIAL_CONTACTS_FILE = "trivial_contacts.npz"
@@ -72,7 +75,7 @@ class Run:
     num_objects: int
     object_ids: tuple[int, ...]  # objects of the training set: the codes that were trained
     trivial_contacts: dict[int, np.ndarray]  # object id -> (K, 3) nominal contact patch
-    scene_memory: SceneMemory | None  # the training scenes (None: a run written before the memory)
+    scene_memory: SceneRecords | None  # the training scenes (None: a run written before them)
     train_seconds: float
     steps: int
     epochs: float
@@ -339,10 +342,10 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     step_fn = train_step(config, num_steps, mesh)
     state = training.put_replicated(state, mesh)
     batches = step_batches(dataset, patches, config, pool, mesh, progress)
-    memory = build_memory(dataset, patches, config)
+    memory = scene_records(dataset, patches, config)
     if training.is_primary_process():
         save_trivial_contacts(patches, run_dir)
-        save_memory(memory, run_dir)
+        retrieval.save_records(memory, run_dir / retrieval.RECORDS_FILE)
     result = training.run_training(
         state, step_fn, batches, num_steps, run_dir, record,
         steps_per_epoch=steps_per_epoch, checkpoint_every=config.checkpoint_every,
@@ -400,12 +403,28 @@ def save_trivial_contacts(patches: dict[int, np.ndarray], run_dir: Path) -> None
 
 
 def load_trivial_contacts(run_dir: str | Path) -> dict[int, np.ndarray]:
-    """The run's nominal contact patch of every object: object id -> (K, 3)."""
+    """The run's nominal contact patch of every object: object id -> (K, 3); a DataError naming the file
+    and entry where it is not such a file (``ssd_jax.data.checked_npz``)."""
     patches_path = Path(run_dir) / TRIVIAL_CONTACTS_FILE
     if not patches_path.exists():
         raise FileNotFoundError(f"{patches_path}: missing (the run's nominal contact patches)")
-    with np.load(patches_path) as stored:
-        return {int(k): stored[k] for k in stored.files}
+    stored = read_arrays(patches_path, {}, pattern=(OBJECT_ID_NAME, ArraySpec(REAL, (None, 3))),
+                         kind="file of contact patches")
+    return {int(k): v for k, v in stored.items()}
+
+
+def scene_records(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> SceneRecords:
+    """The records of every scene of ``dataset`` (``EVAL_SURFACE_POINTS`` kept, drawn with
+    ``config.seed``), each with the contact set the force encoder sees (a nominal scene's: its
+    object's patch of ``patches``)."""
+    contacts = [contact_points(s, patches, config.max_contact_points) for s in dataset]
+    return retrieval.build_records(dataset, EVAL_SURFACE_POINTS, config.seed, contacts)
+
+
+def load_scene_records(run_dir: Path) -> SceneRecords | None:
+    """The run's records; None for a run written without them."""
+    path = run_dir / retrieval.RECORDS_FILE
+    return retrieval.load_records(path) if path.is_file() else None
 
 
 def _read_record(run_dir: Path) -> tuple[SSDConfig, int, tuple[int, ...], int]:
@@ -429,7 +448,7 @@ def _read_record(run_dir: Path) -> tuple[SSDConfig, int, tuple[int, ...], int]:
 
 def load_run(run_dir: str | Path) -> Run:
     """The newest readable checkpoint of an SSD run, with its config, nominal contact patches and
-    scene memory.
+    scene records.
 
     The restore's template is abstract (shapes and dtypes from
     ``jax.eval_shape``): no parameters are initialised only to be replaced.
@@ -446,7 +465,7 @@ def load_run(run_dir: str | Path) -> Run:
     epochs = int(state.step) / steps_per_epoch
     return Run(
         params=state.params, config=config, num_objects=num_objects,
-        object_ids=object_ids, trivial_contacts=patches, scene_memory=load_memory(run_dir),
+        object_ids=object_ids, trivial_contacts=patches, scene_memory=load_scene_records(run_dir),
         train_seconds=train_seconds, steps=int(state.step), epochs=epochs, run_dir=run_dir,
     )
 

@@ -5,7 +5,7 @@ SDF is the plane z = relu(code[0]) and whose deformation is zero: the first
 layer's bias head reads the offset from the object code. A new object whose
 scenes show the plane z = 0.25 must end with code[0] = 0.25, while every
 network and the trained object's code stay as they were. (Scenes that are not
-a new object are refused as SSD's are: tests/test_estimate.py.)
+a new object are refused as SSD's are: tests/experiments/test_adaptation.py.)
 """
 
 from __future__ import annotations
