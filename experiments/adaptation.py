@@ -1,8 +1,10 @@
 """A new object without retraining (``python -m experiments.object_gen --k K --adapt``), beside retraining.
 
 SSD is trained once on every scene of the *other* objects (the base run, in
-``adapt_base[_target<T>]/runs/ssd`` beside the retrained run's folder:
-``results/object_gen/adapt_base/`` for the paper's target, reused by every k).
+``adapt_base[_target<T>]/runs/ssd`` beside the adaptation's folder:
+``results/object_gen/adapt_base/`` for the paper's target, reused by every k;
+recorded as split ``without_target``, so that the commands of ``python -m
+ssd_jax`` read it as any run).
 For split k (``object_gen``'s: the target's nominal shape plus k of its
 deformations in training), ``ssd_jax.ssd.adapt`` fits the target's code to
 those k + 1 scenes, with the networks frozen or, where the validation below
@@ -16,18 +18,21 @@ code alone, or the code and every network together for 100, 200 or 400
 steps at two network rates) adapts to the other k scenes, and the one with
 the lowest Chamfer distance on the held-out scene adapts to all k + 1. With
 k = 0 there is nothing to hold out and the code alone is fitted. Retraining is the ordinary
-``object_gen`` run of the same split (its metrics.json in
-``results/object_gen/<stem>``, read when it is there and of the same run):
+``object_gen`` run of the same split (its metrics.json in ``object_gen``'s
+``--retrained`` folder, by default ``results/object_gen/<stem>``, read when it
+is there and of the same run):
 its CD and training time stand beside the adaptation's CD and seconds.
 
 VIRDO (``--method virdo``) follows the same path with its own base run
 (``adapt_base[_target<T>]/runs/virdo``) and ``ssd_jax.virdo.adapt``: the code
 alone, every network frozen, nothing to choose.
 
-Writes ``<retrained folder>_adapt/`` (SSD) or ``<retrained folder>_adapt_virdo/``
-beside it (metrics.json in the harness's schema, the adapted model under its
-method's name, plus ``adaptation``: its seconds, the base run's training
-seconds, the chosen config, the validation and the retraining entry; and table.md).
+Writes the folder ``object_gen`` names (its ``--out``, by default the
+retrained run's folder with ``_adapt`` (SSD) or ``_adapt_virdo`` appended):
+metrics.json in the harness's schema, the adapted model under its method's
+name, plus ``adaptation``: its seconds, the base run's training seconds, the
+chosen config, the validation and the retraining entry; and table.md. Why the
+candidates are what they are: docs/decisions.md.
 """
 
 from __future__ import annotations
@@ -37,9 +42,8 @@ import time
 from pathlib import Path
 
 from experiments import common
-from ssd_jax import methods, scoring, sim, training
+from ssd_jax import methods, run_folder, scoring, sim, training
 from ssd_jax.data import Dataset
-from ssd_jax.data.splits import Split
 from ssd_jax.io import markdown_table, write_json, write_text
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.adapt import AdaptConfig, adapt
@@ -53,11 +57,7 @@ JOINT_CODE_LR = AdaptConfig().code_lr  # the code's rate when fitted with the ne
 
 CANDIDATES = (  # the adaptations the validation scene chooses among
     AdaptConfig(),
-    # The code and every network together in one loop (one compilation; the code at its own rate).
-    # Against the code first and then fine-tuning (300 + 200 steps at 1e-4), on the held-out scenes of
-    # k = 3 and 4: CD x 1e3 0.0802 and 0.0722 against 0.0900 and 0.0789, in 14.5 and 15.6 s
-    # against 22.5 and 25.7 s. At most 400 steps: an adaptation stays near 7 % of retraining's time
-    # (k = 4, 400 steps: 22.3 s in a fresh process, compiling included, against 309 s).
+    # the code and every network together in one loop (one compilation; the code at its own rate)
     *(AdaptConfig(code_steps=0, finetune_steps=steps, finetune_lr=rate, finetune_code_lr=JOINT_CODE_LR)
       for steps in (100, 200, 400) for rate in (1e-4, 3e-4)),
 )
@@ -93,9 +93,14 @@ def choose_adaptation(base, nominal, deformed, eval_points: int) -> tuple[AdaptC
     return chosen, {"held_out": held_out.label, "candidates": tried}
 
 
-def base_split(dataset: Dataset, target: int) -> Split:
-    """Every scene of the objects other than ``target`` to train on (nothing to test)."""
-    return Split(train=Dataset(tuple(s for s in dataset if s.object_id != target)), test=Dataset(()))
+BASE_SPLIT = "without_target"  # the base run's split, as its record names it
+
+
+def base_split(dataset: Dataset, target: int) -> common.NamedSplit:
+    """Split ``without_target``: train = test = every scene of the objects other than ``target``
+    (as ``known`` tests what it trained on)."""
+    others = Dataset(tuple(s for s in dataset if s.object_id != target))
+    return common.NamedSplit(BASE_SPLIT, {"target": target}, run_folder.data_fingerprint(dataset), others, others)
 
 
 def retraining_entry(out_dir: Path, identity: dict, method: str = "ssd") -> dict | None:

@@ -4,10 +4,12 @@
         cli.run(main)
 
 A refused output folder, a run directory in use or of another run, a
-``DataError`` of the data, a missing file or a training stopped by a
-non-finite loss (ValueError, OSError, FloatingPointError) ends the command
-with ``error: <message>`` on stderr and exit status 1; with ``--debug``
-anywhere in the arguments the exception propagates with its traceback.
+``DataError`` of the data, a missing file, a checkpoint that cannot be
+written or a training stopped by a non-finite loss
+(``ssd_jax.console.USER_ERRORS``) ends the command with ``error: <message>``
+on stderr and exit status 1, and a warning is one line, ``warning: ...``;
+with ``--debug`` anywhere in the arguments the exception propagates with its
+traceback and warnings keep Python's format.
 """
 
 from __future__ import annotations
@@ -15,26 +17,13 @@ from __future__ import annotations
 import sys
 from typing import Callable
 
-from ssd_jax import host_memory
+from ssd_jax.console import one_line_output
 
-USER_ERRORS = (ValueError, OSError, FloatingPointError)
 DEBUG_FLAG = "--debug"
 
 
-def one_line(error: BaseException) -> str:
-    """An error's message on one line (its type's name when it has none)."""
-    return " ".join(str(error).split()) or type(error).__name__
-
-
 def run(main: Callable[[list[str]], object], argv: list[str] | None = None) -> None:
-    """Applies the host allocator setting (``ssd_jax.host_memory``), then calls ``main(argv)`` (default:
-    the process's arguments, ``--debug`` removed) the module docstring's way."""
+    """Calls ``main(argv)`` (default: the process's arguments, ``--debug`` removed) the module docstring's way."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    debug = DEBUG_FLAG in argv
-    try:
-        host_memory.retain_freed_buffers()
+    with one_line_output(DEBUG_FLAG in argv, f"(add {DEBUG_FLAG} for the traceback)"):
         main([arg for arg in argv if arg != DEBUG_FLAG])
-    except USER_ERRORS as error:
-        if debug:
-            raise
-        raise SystemExit(f"error: {one_line(error)} (add {DEBUG_FLAG} for the traceback)") from None

@@ -11,8 +11,12 @@ looks; everything else is here:
   data is the default, how many forces a split withholds, how many points
   the metric samples). The training budget itself is the method's preset of
   the same name.
+* ``make_split``: the split with its name, options and the data's
+  fingerprint (``NamedSplit``), which the run's record names.
 * One function per job: ``fit_method`` (run directory
-  ``<out>/runs/<method>``, reused or resumed unless ``--fresh``),
+  ``<out>/runs/<method>``, reused or resumed unless ``--fresh``, claimed and
+  recorded as ``python -m ssd_jax train`` does: ``ssd_jax.run_folder``, so
+  that ``render``, ``evaluate``, ``estimate`` and ``view`` read it),
   ``reconstruct_scenes``, ``score_method`` (``ssd_jax.scoring``),
   ``export_meshes``, ``method_entry`` (the metrics.json entry), and
   ``run_split``, which chains them for every method and writes
@@ -29,6 +33,11 @@ deleted or overwritten):
   written). A folder written before that list existed counts as the
   harness's its ``metrics.json``, ``table.md`` and the figures and meshes
   that ``metrics.json`` names.
+* Every name read from that list (or from an old ``metrics.json``) must be a
+  plain relative path (no ``..``, no absolute path) that resolves inside the
+  folder, links followed; one that does not is refused, naming the file that
+  lists it, before anything is deleted. Every file written is checked the
+  same way.
 * It deletes only listed files: a listed mesh or figure that this run does
   not write again (a stale one of an earlier run). Anything else in the
   folder, in ``figures/`` and ``meshes/<method>/`` included, stays as it is.
@@ -53,13 +62,14 @@ import os
 import shutil
 import tempfile
 import time
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from ssd_jax import methods, scoring, sim, training
+from ssd_jax import methods, run_folder, scoring, sim, training
+from ssd_jax.console import bounded_int
 from ssd_jax.data import Dataset, Scene, load
 from ssd_jax.io import export_mesh, write_json, write_text
 from ssd_jax.methods import TrainedModel
@@ -115,16 +125,7 @@ class Settings:
     devices: int | None = None  # local devices training is split among; None: all of them
 
 
-def positive_int(text: str) -> int:
-    """An argparse type: an integer of at least 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
+positive_int = bounded_int(1)  # an argparse type: an integer of at least 1
 
 def add_common_options(parser: argparse.ArgumentParser) -> None:
     """Adds DESIGN.md's common options (and ``--quiet``) to ``parser``."""
@@ -188,11 +189,23 @@ def load_dataset(path: Path) -> Dataset:
     return load(path)
 
 
-def make_split(name: str, dataset: Dataset, **options):
-    """``ssd_jax.data.splits.make(name, dataset, **options)``: the only way splits are built."""
+@dataclasses.dataclass(frozen=True)
+class NamedSplit:
+    """A split with what a run's record says of it: its name, options and the data's fingerprint."""
+
+    name: str
+    options: dict
+    data_fingerprint: str  # ssd_jax.run_folder.data_fingerprint of the whole dataset
+    train: Dataset
+    test: Dataset
+
+
+def make_split(name: str, dataset: Dataset, **options) -> NamedSplit:
+    """``ssd_jax.data.splits.make(name, dataset, **options)`` with its name: the only way splits are built."""
     from ssd_jax.data import splits
 
-    return splits.make(name, dataset, **options)
+    split = splits.make(name, dataset, **options)
+    return NamedSplit(name, options, run_folder.data_fingerprint(dataset), split.train, split.test)
 
 
 def scene_name(object_id: int, deform_id: int | None) -> str:
@@ -211,6 +224,30 @@ def now_iso() -> str:
 def _relative(out_dir: Path, path: Path) -> str:
     """``path`` relative to ``out_dir``, as the manifest lists it (POSIX separators)."""
     return Path(path).relative_to(out_dir).as_posix()
+
+
+def _is_plain_relative(name: str) -> bool:
+    """Whether ``name`` is a relative POSIX path written the one way ``_relative`` writes it: no
+    ``..``, ``.``, empty part, backslash or leading slash."""
+    path = PurePosixPath(name)
+    return bool(name) and "\\" not in name and path.as_posix() == name and not path.is_absolute() \
+        and ".." not in path.parts
+
+
+def _resolves_inside(out_dir: Path, name: str) -> bool:
+    """Whether ``out_dir / name``, links followed, lies inside ``out_dir``."""
+    return (out_dir / name).resolve().is_relative_to(out_dir.resolve())
+
+
+def path_inside(out_dir: Path, name, source: Path) -> Path:
+    """``out_dir / name`` for ``name`` (an entry of ``source``, a record the harness keeps of the
+    folder) that is a plain relative path resolving inside ``out_dir``, links followed; else
+    ``OutputConflictError`` naming ``source`` and the entry."""
+    if isinstance(name, str) and _is_plain_relative(name) and _resolves_inside(out_dir, name):
+        return out_dir / name
+    raise OutputConflictError(f"{source}: lists {name!r}, which is not a file inside {out_dir} (a path with "
+                              "'..', an absolute path or a link out of it); the harness deletes and overwrites "
+                              "only its own files there: remove the entry or choose another --out")
 
 
 def harness_document(path: Path) -> dict | None:
@@ -232,17 +269,28 @@ def owned_files(out_dir: Path) -> set[str]:
     manifest = out_dir / MANIFEST_FILE
     if manifest.exists():
         try:
-            return set(json.loads(manifest.read_text())["files"])
+            names = json.loads(manifest.read_text())["files"]
+            listed = set(names) if isinstance(names, list) else None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as error:
             raise OutputConflictError(f"{manifest}: unreadable ({error!r}); the harness cannot tell "
                                       "its files from others: choose another --out") from None
+        if listed is None:
+            raise OutputConflictError(f"{manifest}: 'files' is not a list; the harness cannot tell its files "
+                                      "from others: choose another --out")
+        return {_checked(out_dir, name, manifest) for name in sorted(listed, key=str)}
     previous = harness_document(out_dir / METRICS_FILE)
     if previous is None:
         return set()
     named = {METRICS_FILE, TABLE_FILE, *previous.get("figures", [])}
     for entry in previous["methods"].values():
         named.update(scene["mesh"] for scene in entry.get("per_scene", []) if "mesh" in scene)
-    return named
+    return {_checked(out_dir, name, out_dir / METRICS_FILE) for name in sorted(named, key=str)}
+
+
+def _checked(out_dir: Path, name, source: Path) -> str:
+    """``name`` itself once ``path_inside`` has found it inside ``out_dir``."""
+    path_inside(out_dir, name, source)
+    return name
 
 
 def _save_owned(out_dir: Path, files: set[str]) -> None:
@@ -262,6 +310,11 @@ def claim(out_dir: Path, paths: Iterable[Path]) -> None:
     (``OutputConflictError``), recording nothing, where one exists and is not the harness's."""
     owned = owned_files(out_dir)
     wanted = {_relative(out_dir, path) for path in paths}
+    outside = sorted(name for name in wanted if not _resolves_inside(out_dir, name))
+    if outside:
+        raise OutputConflictError(f"{out_dir / outside[0]}: resolves to {(out_dir / outside[0]).resolve()}, outside "
+                                  f"{out_dir} (through a link); the harness writes only inside its folder: "
+                                  "choose another --out")
     foreign = sorted(name for name in wanted - owned if (out_dir / name).exists())
     if foreign:
         raise OutputConflictError(_foreign_files_message(out_dir, foreign))
@@ -277,7 +330,7 @@ def remove_stale(out_dir: Path, folder: Path, keep: Iterable[Path]) -> None:
     kept = {_relative(out_dir, path) for path in keep}
     stale = {name for name in owned if name.startswith(prefix) and name not in kept}
     for name in stale:
-        (out_dir / name).unlink(missing_ok=True)
+        path_inside(out_dir, name, out_dir / MANIFEST_FILE).unlink(missing_ok=True)
     if stale:
         _save_owned(out_dir, owned - stale)
 
@@ -323,15 +376,22 @@ def device_options(settings: Settings) -> dict:
     return {} if settings.devices is None else {"devices": settings.devices}
 
 
-def fit_method(module, split, settings: Settings, run_dir: Path, preset=None) -> tuple[TrainedModel, float]:
+def fit_method(module, split: NamedSplit, settings: Settings, run_dir: Path,
+               preset=None) -> tuple[TrainedModel, float]:
     """(trained model, wall seconds): ``fit`` on the split's train scenes into ``run_dir`` (on
     ``settings.devices`` devices where given, else the method's default: all), with the preset of
-    ``settings`` or ``preset`` (a name or the method's own config object) where given."""
+    ``settings`` or ``preset`` (a name or the method's own config object) where given; the folder
+    is claimed and recorded as ``python -m ssd_jax train`` does (``ssd_jax.run_folder``)."""
     started = time.perf_counter()
-    model = module.fit(split.train, run_dir, preset=settings.preset.name if preset is None else preset,
-                       seed=settings.seed, fresh=settings.fresh, progress=settings.progress,
-                       **device_options(settings))
-    return model, time.perf_counter() - started
+    with run_folder.claimed(run_dir):
+        model = module.fit(split.train, run_dir, preset=settings.preset.name if preset is None else preset,
+                           seed=settings.seed, fresh=settings.fresh, progress=settings.progress,
+                           **device_options(settings))
+    seconds = time.perf_counter() - started
+    record = run_folder.RunRecord(model.method, str(Path(settings.data_path).resolve()), split.data_fingerprint,
+                                  split.name, split.options)
+    run_folder.write_record(run_dir, record, split.train)
+    return model, seconds
 
 
 def reconstruct_scenes(module, model: TrainedModel, scenes: Sequence[Scene],
@@ -492,7 +552,7 @@ def load_meshes(out_dir: Path, entry: dict) -> dict:
 
     loaded = {}
     for e in entry["per_scene"]:
-        shape = trimesh.load(out_dir / e["mesh"], process=False)
+        shape = trimesh.load(path_inside(out_dir, e["mesh"], out_dir / METRICS_FILE), process=False)
         if isinstance(shape, trimesh.PointCloud):
             points = np.asarray(shape.vertices, np.float32)
             shape = methods.SurfacePoints(points, np.zeros_like(points))

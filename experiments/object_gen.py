@@ -7,15 +7,17 @@ as before plus k of the target's deformations, chosen by ``--seed``, in
 training; the others in test). The paper's target is object 2;
 ``--target all`` runs every object in turn, each with its own training.
 
-    python -m experiments.object_gen --k 0|1|2|3|4 [--target 2|all] [--adapt]
+    python -m experiments.object_gen --k 0|1|2|3|4 [--target 2|all] [--adapt [--retrained DIR]]
                                      [--method ssd|virdo|all] [--preset paper|cpu|smoke]
                                      [--data PATH] [--out DIR] [--seed N] [--fresh]
 
 ``--adapt`` (``--method ssd`` or ``virdo``) does not retrain: the method trained
 once without the target learns the target's code from the split's training
-scenes of it (``experiments.adaptation``; SSD may fit its networks too), written to
-``<stem>_adapt`` (SSD) or ``<stem>_adapt_virdo`` beside the retrained run it
-is compared with.
+scenes of it (``experiments.adaptation``; SSD may fit its networks too). It
+writes ``--out`` (by default ``<stem>_adapt`` for SSD or ``<stem>_adapt_virdo``
+beside the retrained run's default folder), keeps the base run in
+``adapt_base[_target<T>]`` beside it, and is compared with the retrained run
+in ``--retrained`` (default: that run's default folder).
 
 Writes by default ``results/object_gen/no_deformed`` (k = 0) or
 ``results/object_gen/k<k>`` for the paper's target; another target T goes to
@@ -73,6 +75,37 @@ def render_table(document: dict) -> str:
             + tables.run_metrics_table(document) + tables.run_notes(document) + tables.figure_links(document))
 
 
+def default_folder(stem: str, target: int | str, object_id: int) -> Path:
+    """The default folder of the ordinary run of one target: ``results/object_gen/<stem>[_target<T>]``,
+    or ``.../<stem>_all/target<T>`` for ``--target all``."""
+    if target == "all":
+        return common.default_out(EXPERIMENT, f"{stem}_all") / f"target{object_id}"
+    suffix = "" if object_id == paper_numbers.PAPER_TARGET_OBJECT else f"_target{object_id}"
+    return common.default_out(EXPERIMENT, stem + suffix)
+
+
+def folder(out: Path | None, stem: str, target: int | str, object_id: int) -> Path:
+    """The folder of one target's run: ``--out`` (``out/target<T>`` for ``--target all``), else
+    ``default_folder``."""
+    if out is None:
+        return default_folder(stem, target, object_id)
+    return Path(out) / f"target{object_id}" if target == "all" else Path(out)
+
+
+def adapt_folder(out: Path | None, stem: str, target: int | str, object_id: int, method: str) -> Path:
+    """The folder ``--adapt`` writes: ``--out``'s (``folder``), else the retrained run's default folder
+    with ``ADAPT_FOLDERS[method]`` appended."""
+    if out is not None:
+        return folder(out, stem, target, object_id)
+    default = default_folder(stem, target, object_id)
+    return default.with_name(default.name + ADAPT_FOLDERS[method])
+
+
+def base_name(object_id: int) -> str:
+    """The folder of the adaptation's base run, beside the adaptation's: ``adapt_base[_target<T>]``."""
+    return "adapt_base" if object_id == paper_numbers.PAPER_TARGET_OBJECT else f"adapt_base_target{object_id}"
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     """Runs one k for one target (or every target); returns the metrics documents written."""
     parser = argparse.ArgumentParser(prog=f"python -m experiments.{EXPERIMENT}",
@@ -84,39 +117,38 @@ def main(argv: list[str] | None = None) -> list[dict]:
                              "as in the paper; object 1 on the smoke data)")
     parser.add_argument("--adapt", action="store_true",
                         help="SSD or VIRDO without retraining: fit the target's code to a model trained without "
-                             "it, beside the retrained run of --out (experiments.adaptation)")
+                             "it, into --out (default: beside the retrained run's folder; experiments.adaptation)")
+    parser.add_argument("--retrained", type=Path, default=None, metavar="DIR",
+                        help="with --adapt: the folder of the retrained run to compare with (default: its default "
+                             "folder; with --target all, DIR/target<T>)")
     common.add_common_options(parser)
     args = parser.parse_args(argv)
     if args.adapt and args.method not in ADAPT_FOLDERS:
         parser.error(f"--adapt takes --method {' or '.join(ADAPT_FOLDERS)}; got --method {args.method}")
+    if args.retrained is not None and not args.adapt:
+        parser.error("--retrained names the run an --adapt run is compared with; add --adapt")
     settings = common.settings_from_args(args)
     dataset = common.load_dataset(settings.data_path)
     target = settings.preset.target if args.target is None else args.target
     stem = run_stem(args.k)
-    if target == "all":
-        base = args.out or common.default_out(EXPERIMENT, f"{stem}_all")
-        runs = [(t, Path(base) / f"target{t}") for t in dataset.object_ids]
-    else:
-        suffix = "" if target == paper_numbers.PAPER_TARGET_OBJECT else f"_target{target}"
-        runs = [(target, args.out or common.default_out(EXPERIMENT, stem + suffix))]
     planned = []
-    for object_id, out_dir in runs:
+    for object_id in dataset.object_ids if target == "all" else (target,):
         options = split_options(args.k, object_id, settings.seed)
         split = common.make_split(split_name(args.k), dataset, **options)
         if methods.objects_without_training(split.train, split.test):
             raise SystemExit(f"error: --k {args.k} --target {object_id}: {settings.data_path} has no nominal scene "
                              f"of object {object_id}, so its training set shows nothing of the object and its "
                              "deformations would be answered by an untrained code")
-        planned.append((out_dir, options, split))
+        planned.append((object_id, options, split))
     documents = []
-    for out_dir, options, split in planned:
+    for object_id, options, split in planned:
         if args.adapt:
-            target_id = options["target"]
-            base = "adapt_base" if target_id == paper_numbers.PAPER_TARGET_OBJECT else f"adapt_base_target{target_id}"
-            adapt_dir = out_dir.with_name(out_dir.name + ADAPT_FOLDERS[args.method])
-            documents.append(adaptation.run(args.k, target_id, split, split_name(args.k), options, dataset, settings,
-                                            adapt_dir, out_dir.parent / base, out_dir, args.method))
+            adapt_dir = adapt_folder(args.out, stem, target, object_id, args.method)
+            documents.append(adaptation.run(args.k, object_id, split, split_name(args.k), options, dataset, settings,
+                                            adapt_dir, adapt_dir.parent / base_name(object_id),
+                                            folder(args.retrained, stem, target, object_id), args.method))
             continue
+        out_dir = folder(args.out, stem, target, object_id)
         document = common.run_split(EXPERIMENT, split_name(args.k), split, settings, out_dir,
                                     options, render_table=render_table)
         common.print_summary(document, out_dir)

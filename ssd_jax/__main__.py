@@ -2,18 +2,29 @@
 
     python -m ssd_jax [--debug] train --method ssd|virdo|nearest --data PATH --split NAME --out RUN
                                       [--preset cpu] [--option k=v ...] [--seed N] [--fresh] [--devices N]
-                                      [--coordinator-address HOST:PORT --num-processes N --process-id I]
+                                      [--coordinator-address HOST:PORT --num-processes N --process-id I
+                                       --initialization-timeout S]
     python -m ssd_jax [--debug] render --run RUN --object I --force FX,FY,FZ [--contact FILE] --out mesh.ply
+                                       [--overwrite]
     python -m ssd_jax [--debug] evaluate --run RUN [--points N]
-    python -m ssd_jax [--debug] estimate --run RUN --object I --force FX FY FZ --points observed.ply --out mesh.ply
+    python -m ssd_jax [--debug] estimate --run RUN --object I --force FX FY FZ --points observed.ply
+                                         --out mesh.ply [--overwrite]
+    python -m ssd_jax [--debug] view --run RUN [--data PATH] [--compare RUN ...] [--host 127.0.0.1] [--port P]
+                                     [--save-dir DIR]
+
+A force is three numbers in any float notation, comma- or space-separated
+(``--force -1.2e+00,3,4`` or ``--force -1.2e+00 3 4``).
 
 ``train`` refuses a split whose test set holds an object without any training
-scene, trains, then records in ``RUN/cli.json`` the method, the data path, a
-fingerprint of the data's content (``data_fingerprint``), the split and its
-options, and what the training set shows of each object
-(``methods.training_range``: scene counts, force and contact ranges).
-``render`` and ``evaluate`` read the method from there. Without ``--data``
-the simulator's ``paper`` dataset is used (generated and cached on first use).
+scene, claims ``--out`` (``ssd_jax.run_folder``: only a new or empty folder,
+or a run folder of this program, is trained into; a user's files are never
+overwritten), trains, then writes the run's record ``RUN/cli.json``: method,
+data path, a fingerprint of the data's content, the split and its options,
+and what the training set shows of each object (``methods.training_range``).
+The experiments write the same record into their ``runs/<method>``, so
+``render``, ``evaluate``, ``estimate`` and ``view`` read any run. Without
+``--data`` the simulator's ``paper`` dataset is used (generated and cached on
+first use).
 
 ``render`` refuses an object without training scenes and contact points
 outside the data's normalised frame [-1, 1]^3, warns (on stderr) when the
@@ -23,6 +34,11 @@ shape whose every vertex is finite: on a refusal an existing file is left as
 it was. ``--contact`` is a ``.npy`` (C, 3) array or a text file of C rows
 "x y z" in the normalised frame; without it the object's nominal contact is
 used.
+
+``render`` and ``estimate`` refuse an ``--out`` inside the run folder or
+naming one of the command's inputs (the run's data, ``--points``,
+``--contact``), and an existing file that is not a PLY this program wrote
+unless ``--overwrite`` is given.
 
 ``evaluate`` scores the split's test scenes (``ssd_jax.scoring``: Chamfer x
 1e3, F-score, normal consistency; nominal and deformed apart) and writes
@@ -38,16 +54,15 @@ contact unknown (each method's ``estimate``). An empty, non-finite or
 misshapen cloud and an object without training scenes are refused; a force
 outside the training range is warned about, with the range.
 
-A refusal or an error of the input (``DataError``, invalid JSON, a missing
-file) is one line on stderr, ``error: ...``, with exit status 1 (argparse's
-usage errors: 2); ``--debug`` shows the traceback of an error instead.
+A refusal or an error of the input (``ssd_jax.console.USER_ERRORS``) is one
+line on stderr, ``error: ...``, with exit status 1 (argparse's usage errors:
+2), and a warning is one line, ``warning: ...``; ``--debug`` shows the
+traceback of an error and Python's own warnings instead.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import hashlib
 import json
 import sys
 import time
@@ -55,16 +70,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax import distributed, methods, scoring
-from ssd_jax.io import export_mesh, read_json, write_json
-from ssd_jax.viewer import command_view
+from ssd_jax import distributed, host_memory, methods, run_folder, scoring, viewer
+from ssd_jax.console import USER_ERRORS, bounded_int, one_line, one_line_output
+from ssd_jax.io import export_mesh, read_json, write_json, written_by_export_mesh
 
-CLI_FILE = "cli.json"
+CLI_FILE = run_folder.RECORD_FILE
 METRICS_FILE = "metrics.json"
-RECORD_FIELDS = {"method": str, "data": str, "split": str, "options": dict}  # cli.json's required fields
-# DataError, invalid JSON and a refused run directory are ValueErrors, a missing file an OSError, a
-# training stopped by a non-finite loss a FloatingPointError.
-USER_ERRORS = (ValueError, OSError, FloatingPointError)
 SEED_LIMIT = 2**31  # seeds 0 <= N < 2^31: every method's PRNG keys (seed and seed + 1) stay distinct
 MAX_EVAL_POINTS = 1_000_000  # points per mesh evaluate may draw (100x the tables' 10,000)
 MAX_CONTACT_FILE_BYTES = 16 * 2**20  # a contact file larger than this is refused before it is read
@@ -95,6 +106,7 @@ def _parse_option(text: str) -> tuple[str, object]:
 
 
 def _parse_force(text: str) -> np.ndarray:
+    """``--force``'s (3,) float32 value from ``FX,FY,FZ`` (what ``_glued_forces`` makes of three values)."""
     try:
         force = np.array([float(v) for v in text.split(",")], np.float32)
     except ValueError:
@@ -104,19 +116,27 @@ def _parse_force(text: str) -> np.ndarray:
     return force
 
 
-def _bounded_int(low: int, high: int):
-    """An argparse type: an integer from ``low`` to ``high``, both included."""
+def _is_numbers(text: str) -> bool:
+    """Whether ``text`` is one number or comma-separated numbers, in any float notation."""
+    try:
+        [float(part) for part in text.split(",")]
+    except ValueError:
+        return False
+    return True
 
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"must be an integer from {low:,} to {high:,}, got {text}")
-        return value
 
-    return parse
+def _glued_forces(argv: list[str]) -> list[str]:
+    """``argv`` with each ``--force`` and the numbers after it as one ``--force=FX,FY,FZ``: argparse
+    takes ``-1.2e+00`` for an option (it knows negative numbers only as ``-1`` and ``-1.5``)."""
+    glued, index = [], 0
+    while index < len(argv):
+        token, index = argv[index], index + 1
+        values = []
+        while token == "--force" and index < len(argv) and _is_numbers(argv[index]):
+            values.append(argv[index])
+            index += 1
+        glued.append(f"--force={','.join(values)}" if values else token)
+    return glued
 
 
 def _read_contact_array(path: Path) -> np.ndarray:
@@ -151,21 +171,6 @@ def _load_contact(path: Path) -> np.ndarray:
     return contact
 
 
-def data_fingerprint(dataset) -> str:
-    """16 hex digits of the SHA-256 of every scene's fields (ids, arrays with their shapes, scale), in
-    order: the data's content, whatever file format or zip timestamps hold it."""
-    digest = hashlib.sha256()
-    for scene in dataset:
-        for field in dataclasses.fields(scene):
-            value = getattr(scene, field.name)
-            if isinstance(value, np.ndarray):
-                digest.update(f"{field.name}{value.shape}{value.dtype}".encode())
-                digest.update(np.ascontiguousarray(value).tobytes())
-            else:
-                digest.update(f"{field.name}={value!r}".encode())
-    return digest.hexdigest()[:16]
-
-
 def _dataset(data: str | None):
     """(dataset, resolved path) of ``--data`` (None: the simulator's cached ``paper`` dataset)."""
     from ssd_jax.data import load
@@ -175,24 +180,6 @@ def _dataset(data: str | None):
 
         data = str(default_dataset_path("paper"))
     return load(data), str(Path(data).resolve())
-
-
-def _recorded(run_dir: Path) -> dict:
-    """The run's ``cli.json`` (method, data, fingerprint, split, options, training range), checked."""
-    cli_path = run_dir / CLI_FILE
-    if not run_dir.is_dir():
-        refuse(f"--run {run_dir}: no such directory")
-    if not cli_path.exists():
-        refuse(f"{cli_path}: missing; was {run_dir} trained with 'python -m ssd_jax train'?")
-    record = read_json(cli_path)
-    if not isinstance(record, dict):
-        refuse(f"{cli_path}: expected a JSON object, got {type(record).__name__}")
-    for field, kind in RECORD_FIELDS.items():
-        if not isinstance(record.get(field), kind):
-            refuse(f"{cli_path}: field {field!r} is missing or not a JSON {kind.__name__}")
-    if record["method"] not in methods.REGISTRY:
-        refuse(f"{cli_path}: field 'method' is {record['method']!r}, not one of {', '.join(methods.names())}")
-    return record
 
 
 def _well_formed_range(ranges) -> bool:
@@ -226,7 +213,7 @@ def _training_range(record: dict, run_dir: Path) -> dict | None:
         return methods.training_range(splits.make(record["split"], dataset, **record["options"]).train)
     except USER_ERRORS as error:
         warn(f"{run_dir / CLI_FILE} records no training range and its recorded data cannot give one "
-             f"({_one_line(error)}); the query is not checked against the training scenes")
+             f"({one_line(error)}); the query is not checked against the training scenes")
         return None
 
 
@@ -276,12 +263,13 @@ def _check_record_before_training(out: Path, method: str, fresh: bool) -> None:
 
 
 def command_train(args: argparse.Namespace) -> None:
-    """``train``: fit the method on the split's training set, then record the run in cli.json (in a
-    multi-process job, ``ssd_jax.distributed``, every process trains and the first records)."""
+    """``train``: claim ``--out``, fit the method on the split's training set, then record the run in
+    cli.json (in a multi-process job, ``ssd_jax.distributed``, every process trains and the first
+    records)."""
+    distributed.initialize(distributed.settings_from_args(args))  # first: it ends a failed join at its timeout
     from ssd_jax import training
     from ssd_jax.data import splits
 
-    distributed.initialize(distributed.settings_from_args(args))
     method = methods.get(args.method)
     if args.preset not in method.PRESETS:
         refuse(f"--preset {args.preset!r}: method {args.method} has presets {', '.join(method.PRESETS)}")
@@ -294,14 +282,15 @@ def command_train(args: argparse.Namespace) -> None:
                f"object(s) {', '.join(map(str, untrained))} have no scene of their object in the training "
                f"set of {data_path} (no nominal scene?); they would be answered by untrained codes")
     out = Path(args.out)
+    run_folder.check_claimable(out)  # before --fresh retires a record, which must be this program's
     _check_record_before_training(out, args.method, args.fresh)
-    model = _naming_invalid_json(out, lambda: method.fit(split.train, out, preset=args.preset, seed=args.seed,
-                                                          fresh=args.fresh, devices=args.devices))
+    with run_folder.claimed(out):
+        model = _naming_invalid_json(out, lambda: method.fit(split.train, out, preset=args.preset, seed=args.seed,
+                                                              fresh=args.fresh, devices=args.devices))
     if not training.is_primary_process():
         return
-    write_json({"method": args.method, "data": data_path, "data_fingerprint": data_fingerprint(dataset),
-                "split": args.split, "options": options, "training_range": methods.training_range(split.train)},
-               out / CLI_FILE)
+    record = run_folder.RunRecord(args.method, data_path, run_folder.data_fingerprint(dataset), args.split, options)
+    run_folder.write_record(out, record, split.train)
     print(f"trained {args.method}: {model.epochs} epochs on {len(split.train)} scenes in "
           f"{model.train_seconds:.1f} s ({model.num_params:,} parameters); run: {out}")
 
@@ -311,10 +300,32 @@ def _kept_or_not(path: Path) -> str:
     return f"{path} left as it was" if path.exists() else f"{path} not written"
 
 
+def _check_out(out: Path, overwrite: bool, run_dir: Path, inputs: dict[str, Path]) -> None:
+    """Refuses an ``--out`` inside the run folder or naming one of the command's ``inputs`` (what ->
+    path), whatever ``overwrite`` says, and without it an existing file that is not a PLY this
+    program wrote."""
+    target = out.resolve()
+    if target.is_relative_to(run_dir.resolve()):
+        refuse(f"--out {out}: inside the run folder {run_dir}, whose files are the run's; write the mesh "
+               "elsewhere")
+    for what, path in inputs.items():
+        if path.resolve() == target:
+            refuse(f"--out {out}: is {what} ({path}); write the mesh elsewhere")
+    if out.is_dir():
+        refuse(f"--out {out}: is a directory; name a .ply file")
+    if out.exists() and not overwrite and not written_by_export_mesh(out):
+        refuse(f"--out {out}: exists and is not a PLY that ssd_jax wrote; pass --overwrite to replace it, or "
+               "choose another name")
+
+
 def command_render(args: argparse.Namespace) -> None:
     """``render``: one shape of a trained object as a PLY, or a refusal that writes nothing."""
     run_dir, out = Path(args.run), Path(args.out)
-    recorded = _recorded(run_dir)
+    recorded = run_folder.read_record(run_dir)
+    inputs = {"the run's data": Path(recorded["data"])}
+    if args.contact is not None:
+        inputs["--contact"] = Path(args.contact)
+    _check_out(out, args.overwrite, run_dir, inputs)
     contact = None if args.contact is None else _load_contact(Path(args.contact))
     _check_query(_training_range(recorded, run_dir), run_dir, args.object, contact, args.force)
     method = methods.get(recorded["method"])
@@ -376,11 +387,9 @@ def _load_observed(path: Path) -> np.ndarray:
 
 def command_estimate(args: argparse.Namespace) -> None:
     """``estimate``: the whole shape from observed points and the measured force, as a PLY, or a refusal."""
-    run_dir, out = Path(args.run), Path(args.out)
-    recorded = _recorded(run_dir)
-    force = np.asarray(args.force, np.float32)
-    if not np.all(np.isfinite(force)):
-        refuse(f"--force {' '.join(map(str, args.force))}: the force must be three finite (float32) numbers")
+    run_dir, out, force = Path(args.run), Path(args.out), args.force
+    recorded = run_folder.read_record(run_dir)
+    _check_out(out, args.overwrite, run_dir, {"the run's data": Path(recorded["data"]), "--points": Path(args.points)})
     observed = _load_observed(Path(args.points))
     _check_query(_training_range(recorded, run_dir), run_dir, args.object, None, force)
     method = methods.get(recorded["method"])
@@ -429,10 +438,10 @@ def command_evaluate(args: argparse.Namespace) -> None:
 
     run_dir = Path(args.run)
     metrics_path = run_dir / METRICS_FILE
-    recorded = _recorded(run_dir)
+    recorded = run_folder.read_record(run_dir)
     method = methods.get(recorded["method"])
     dataset, data_path = _dataset(recorded["data"])
-    fingerprint = data_fingerprint(dataset)
+    fingerprint = run_folder.data_fingerprint(dataset)
     _check_fingerprint(recorded, fingerprint, data_path, run_dir)
     split = splits.make(recorded["split"], dataset, **recorded["options"])
     scenes = list(split.test.scenes)
@@ -463,14 +472,9 @@ def command_evaluate(args: argparse.Namespace) -> None:
           f"{len(failures)}; written {metrics_path}")
 
 
-def _one_line(error: BaseException) -> str:
-    """An error's message on one line (its type's name when it has none)."""
-    text = " ".join(str(error).split())
-    return text or type(error).__name__
-
-
 def main(argv: list[str] | None = None) -> None:
     """Parses ``argv`` and runs its command; an input error ends in one line unless ``--debug``."""
+    argv = _glued_forces(sys.argv[1:] if argv is None else list(argv))
     parser = argparse.ArgumentParser(prog="python -m ssd_jax", description=__doc__.split("\n")[0])
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -483,9 +487,9 @@ def main(argv: list[str] | None = None) -> None:
                        metavar="KEY=VALUE", help="split option, e.g. target=2 or k=3")
     train.add_argument("--out", required=True, help="run directory")
     train.add_argument("--preset", default="cpu", help="training budget: paper, cpu or smoke")
-    train.add_argument("--seed", type=_bounded_int(0, SEED_LIMIT - 1), default=0, help="0 <= N < 2^31")
+    train.add_argument("--seed", type=bounded_int(0, SEED_LIMIT - 1), default=0, help="0 <= N < 2^31")
     train.add_argument("--fresh", action="store_true", help="discard a run found in --out")
-    train.add_argument("--devices", type=_bounded_int(1, MAX_DEVICES), default=None, metavar="N",
+    train.add_argument("--devices", type=bounded_int(1, MAX_DEVICES), default=None, metavar="N",
                        help="local devices each step is split among (default: all of this process's)")
     distributed.add_options(train)
     train.set_defaults(handler=command_train)
@@ -494,43 +498,36 @@ def main(argv: list[str] | None = None) -> None:
     render.add_argument("--run", required=True)
     render.add_argument("--object", type=int, required=True)
     render.add_argument("--force", type=_parse_force, required=True, metavar="FX,FY,FZ",
-                        help="the force; with a leading minus write --force=-1,0,0")
+                        help="the force, newtons: three numbers, comma- or space-separated")
     render.add_argument("--contact", help=".npy or text file of (C, 3) contact points")
     render.add_argument("--out", required=True, help="output .ply")
+    render.add_argument("--overwrite", action="store_true", help="replace an --out that ssd_jax did not write")
     render.set_defaults(handler=command_render)
 
     evaluate = commands.add_parser("evaluate", help="score a run on its split's test scenes")
     evaluate.add_argument("--run", required=True)
-    evaluate.add_argument("--points", type=_bounded_int(1, MAX_EVAL_POINTS),
+    evaluate.add_argument("--points", type=bounded_int(1, MAX_EVAL_POINTS),
                           default=scoring.EVAL_SURFACE_POINTS, help="points sampled per mesh")
     evaluate.set_defaults(handler=command_evaluate)
 
     estimate = commands.add_parser("estimate", help="the whole shape from observed points and a measured force")
     estimate.add_argument("--run", required=True)
     estimate.add_argument("--object", type=int, required=True)
-    estimate.add_argument("--force", type=float, nargs=3, required=True, metavar=("FX", "FY", "FZ"),
-                          help="the measured force; a negative value in plain decimals (-2.5, not -2.5e0)")
+    estimate.add_argument("--force", type=_parse_force, required=True, metavar="FX FY FZ",
+                          help="the measured force, newtons: three numbers, space- or comma-separated")
     estimate.add_argument("--points", required=True, help=".ply, .npy or text file of (N, 3) observed points")
     estimate.add_argument("--out", required=True, help="output .ply")
+    estimate.add_argument("--overwrite", action="store_true", help="replace an --out that ssd_jax did not write")
     estimate.set_defaults(handler=command_estimate)
 
     view = commands.add_parser("view", help="serve the interactive viewer of an SSD run (viser, in the browser)")
-    view.add_argument("--run", required=True, help="SSD run directory")
-    view.add_argument("--data", help="dataset .npz or VIRDO pickle (default: the run's, else simulated 'paper')")
-    view.add_argument("--compare", action="append", default=[], metavar="RUN",
-                      help="a run of another method (virdo, nearest) shown beside SSD's mesh; repeatable")
-    view.add_argument("--host", default="0.0.0.0", help="interface to listen on")
-    view.add_argument("--port", type=int, default=8080, help="port of the page (0: any free port)")
-    view.set_defaults(handler=command_view)
+    viewer.add_options(view)
+    view.set_defaults(handler=viewer.command_view)
 
     args = parser.parse_args(argv)
-    try:
+    with one_line_output(args.debug, f"(python -m ssd_jax --debug {args.command} ... shows the traceback)"):
+        host_memory.retain_freed_buffers()
         args.handler(args)
-    except USER_ERRORS as error:
-        if args.debug:
-            raise
-        raise SystemExit(f"error: {_one_line(error)} (python -m ssd_jax --debug {args.command} ... shows "
-                         "the traceback)") from None
 
 
 if __name__ == "__main__":

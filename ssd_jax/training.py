@@ -1,106 +1,23 @@
-"""Method-agnostic training machinery shared by SSD and VIRDO: state, step, loop, checkpoints.
+"""The training machinery every method shares: state, step, loop, checkpoints, run folder, device mesh.
 
-API (stable; every method builds on it):
-
-    state = create_state(params, optimizer, seed)
-        TrainState(params, opt_state, step, rng): the whole trainable state as
-        one pytree. ``rng`` is a raw uint32 (2,) key, split once per step.
-
-    step_fn = make_train_step(loss_fn, optimizer)
-        ``loss_fn(params, batch, rng) -> (loss, stats)`` with ``loss`` a scalar
-        and ``stats`` a flat dict of scalars (e.g. ``{"loss/vec": ...}``).
-        Returns ``step_fn(state, batch) -> (state, stats)``, jitted once, with
-        the state donated; ``stats`` gains ``"loss"`` and ``"grad_norm"``.
-        Keep every array of ``batch`` the same shape and dtype from step to
-        step (pass the dataset's device arrays inside ``batch`` rather than
-        closing over them) and it never recompiles.
-
+    state = create_state(params, optimizer, seed)             # TrainState(params, opt_state, step, rng)
+    step_fn = make_train_step(loss_fn, optimizer, mesh=None)  # jitted (state, batch) -> (state, stats)
     result = run_training(state, step_fn, batches_fn, num_steps, run_dir, config)
-        Runs ``step_fn(state, batches_fn(step))`` for step = state.step ..
-        num_steps - 1. ``batches_fn`` must be a pure function of the step
-        number so that a resumed run sees the same batches. With
-        ``resume=True`` (the default) a checkpoint in ``run_dir`` is restored
-        first and training continues from its step (a finished run is
-        returned as it is, nothing recompiled); ``resume=False`` deletes the
-        run's checkpoints and log first. Writes into ``run_dir``:
-          config.json       the resolved config (``config``: a dataclass or a
-                            JSON-able dict); resuming with a different one
-                            raises ``RunMismatchError``
-          checkpoints/      orbax ``CheckpointManager``: the whole TrainState
-                            plus ``{"train_seconds": ..., "config": ...}``
-                            every ``checkpoint_every`` steps and at the end
-                            (the newest CHECKPOINTS_KEPT are kept)
-          run.lock          the lock held while training
-          log.jsonl         one line per ``log_every`` steps: step, epoch,
-                            train_seconds and the mean of every stat
-        A non-finite loss (or non-finite parameters at a checkpoint) raises
-        ``NonFiniteLossError`` naming the step; the last good checkpoint stays
-        on disk. Wall time (``train_seconds``) is summed over resumed
-        sessions; the time of steps lost to a kill after the last checkpoint
-        is not counted. Returns ``TrainingResult(state, train_seconds,
-        steps, epochs)``.
+    restore_latest(run_dir, state_template)                   # (TrainState, train_seconds) | None
+    with run_dir_lock(run_dir): ...                           # the lock run_training holds (re-entrant)
+    mesh = data_parallel_mesh(devices)                        # None for one device of one process
 
-    restore_latest(run_dir, state_template) -> (TrainState, train_seconds) | None
-    load_saved_config(run_dir) -> dict
-    check_run_dir(run_dir, config, resume)      raises where run_training would refuse
-    with run_dir_lock(run_dir): ...             the lock run_training holds (re-entrant)
-    codes = with_new_code_row(codes, id, trained) a new object's code row (the trained rows' mean),
-                                                to fit with the networks frozen (each method's adapt)
-    fitted, losses = adam_scan(loss_fn, start, key, steps, learning_rate)
-                                                ``steps`` Adam steps on ``loss_fn(params, key)`` in one
-                                                ``lax.scan`` (jit the caller), a fresh key a step;
-                                                one rate, or a dict of rates keyed like ``start``
-
-Data parallelism (one process, or several joined by ``ssd_jax.distributed``):
-
-    mesh = data_parallel_mesh(devices)          1-d mesh (axis MESH_AXIS) over ``devices``
-                                                local devices of every process (None: all of
-                                                them); None for one device in one process,
-                                                where everything runs as without a mesh
-    state = put_replicated(state, mesh)         parameters and optimiser state on every device
-    rows = put_device_rows(row_of_device, mesh) arrays (mesh.size, ...) split over the mesh, row j
-                                                on device j (only this process's rows are built)
-    step_fn = make_train_step(loss_fn, optimizer, mesh)
-                                                the step jitted with a replicated state out: the
-                                                loss's batch-sharded arrays make jit insert the
-                                                reductions (gradients summed over the devices)
-    params = to_local(params)                   mesh arrays copied onto this process's first device
-
-    With a mesh, ``run_training`` works as above; the state passed in is
-    replicated (its restore lands on the same devices), and a checkpoint saved
-    on one device count restores on any other (``restore_latest`` puts each
-    leaf where the template's leaf is, never where it was saved from). With
-    several processes, all of them run the loop (orbax writes the checkpoints
-    together), while only the first (``is_primary_process``) holds the lock,
-    writes ``config.json`` and the log and moves unreadable checkpoints aside;
-    the others wait for it at each such point (``sync_processes``). The run
-    directory must be on a file system every process sees.
-
-Run directories (the rules every method's run follows):
-
-* A run is resumed or reused only when ``config.json`` equals the config asked
-  for (each method puts its data fingerprint in it, so data and split are part
-  of it). Checkpoints without a ``config.json`` are refused: nothing says
-  what they were trained on. ``resume=False`` (the command line's
-  ``--fresh``) discards them.
-* Every checkpoint records the config it was trained with; restoring one
-  whose record differs from ``config.json`` (an edited file) raises
-  ``RunMismatchError`` naming the fields, and a template whose parameter
-  shapes differ from the checkpoint's raises it naming the parameter.
-* Restoring tries the checkpoints newest first: an unreadable one (truncated,
-  deleted or corrupt files) is skipped with a ``CheckpointFallbackWarning``
-  naming it and the step restored instead; when training resumes, the
-  unreadable one is moved to ``unreadable_checkpoints/``, never deleted.
-  With none readable, ``CheckpointError`` lists each one's reason.
-* While a run trains, its directory is locked (``run.lock``, an exclusive
-  ``flock`` released when the process ends, however it ends); a second
-  writer gets ``RunLockedError`` naming the directory, the lock and its
-  holder.
-* Log lines past the restored step (all of them when no checkpoint was
-  written) are dropped before training continues.
-
-Every refusal is a ``RunDirectoryError`` (a ``ValueError``) with a one-line
-message naming the directory or file.
+``loss_fn(params, batch, rng) -> (loss, stats)``; ``batches_fn`` is a pure
+function of the step, so that a resumed run sees the same batches.
+``run_training`` resumes from the newest readable checkpoint of ``run_dir``
+(``resume=False``: starts over) and writes ``config.json`` (a resumed run
+must ask for the same one), ``checkpoints/`` (orbax), ``log.jsonl`` and
+``run.lock``. A non-finite loss raises ``NonFiniteLossError`` and a
+checkpoint that cannot be written ``CheckpointWriteError``, each naming the
+step and the last good checkpoint; every refusal of a run folder is a
+``RunDirectoryError`` (a ``ValueError``) with a one-line message naming the
+directory or file. The rules of run folders, checkpoints and several
+processes: docs/training.md.
 """
 
 from __future__ import annotations
@@ -110,8 +27,10 @@ import dataclasses
 import datetime
 import fcntl
 import json
+import logging
 import math
 import os
+import re
 import shutil
 import socket
 import sys
@@ -165,6 +84,11 @@ class CheckpointFallbackWarning(UserWarning):
 
 class NonFiniteLossError(FloatingPointError):
     """Training produced a NaN/inf loss or parameters; the message names the step and checkpoint."""
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (a full disk, say); the message names the step, the reason and
+    the last good checkpoint."""
 
 
 class DeviceCountError(ValueError):
@@ -433,20 +357,38 @@ def run_dir_lock(run_dir: str | Path) -> Iterator[Path]:
     both take it); another thread or process gets ``RunLockedError`` at once.
     In a job of several processes only the first takes it.
     The lock is an ``flock`` on the file, so it ends with its process however
-    that ends; the file stays (it holds the last holder's pid and host).
+    that ends; the file stays (it holds the last holder's pid and host),
+    except where the block raises: then a lock file the block created goes,
+    and so do the folders it created, where nothing else was written in them.
     """
     run_dir = Path(run_dir)
+    created = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]
     run_dir.mkdir(parents=True, exist_ok=True)
     lock_path = run_dir / LOCK_FILE
+    try:
+        with _holding(run_dir, lock_path):
+            yield lock_path
+    except BaseException:
+        for folder in created:  # innermost first; a folder holding anything else stays
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+
+
+@contextlib.contextmanager
+def _holding(run_dir: Path, lock_path: Path) -> Iterator[None]:
+    """``run_dir_lock``'s lock: taken by the job's first process, re-entrant within a thread; a lock
+    file created here is removed again where the block raises."""
     if not is_primary_process():  # the job's first process holds the lock for all of its processes
-        yield lock_path
+        yield
         return
     key, thread = str(lock_path.resolve()), threading.get_ident()
     with _held_locks_guard:
         reentered = _held_locks.get(key) == thread
     if reentered:  # the outer block holds it and releases it
-        yield lock_path
+        yield
         return
+    new_file = not lock_path.exists()
     stream = lock_path.open("a+")
     try:
         fcntl.flock(stream, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -465,7 +407,11 @@ def run_dir_lock(run_dir: str | Path) -> Iterator[Path]:
         stream.flush()
         with _held_locks_guard:
             _held_locks[key] = thread
-        yield lock_path
+        yield
+    except BaseException:
+        if new_file:
+            lock_path.unlink(missing_ok=True)  # still held: nobody else can have taken it meanwhile
+        raise
     finally:
         with _held_locks_guard:
             _held_locks.pop(key, None)
@@ -482,6 +428,8 @@ def _now() -> str:
 
 
 def _manager(run_dir: Path) -> ocp.CheckpointManager:
+    """The run's orbax manager (synchronous saves), with orbax's abandoned reports dropped."""
+    _drop_abandoned_orbax_reports()
     options = ocp.CheckpointManagerOptions(
         max_to_keep=CHECKPOINTS_KEPT, enable_async_checkpointing=False
     )
@@ -572,7 +520,6 @@ def _restore_newest_readable(run_dir: Path, state_template: TrainState) -> Resto
     steps = checkpoint_steps(run_dir)
     if not steps:
         return None
-    _drop_abandoned_read_errors()
     reasons: list[str] = []
     with _manager(run_dir) as manager:
         for step in steps:
@@ -581,7 +528,8 @@ def _restore_newest_readable(run_dir: Path, state_template: TrainState) -> Resto
             except (RunMismatchError, MemoryError):  # a mismatch or a lack of memory is not a damaged file
                 raise
             except Exception as error:  # any failure to read makes this checkpoint unusable
-                reasons.append(f"step {step}: {type(error).__name__}: {_first_line(error)}")
+                cause = _root_cause(error)
+                reasons.append(f"step {step}: {type(cause).__name__}: {_first_line(cause)}")
                 continue
             if reasons:
                 warnings.warn(
@@ -595,26 +543,44 @@ def _restore_newest_readable(run_dir: Path, state_template: TrainState) -> Resto
     )
 
 
-def _drop_abandoned_read_errors() -> None:
-    """Stops the reads orbax abandons when one array of a checkpoint fails from printing a
-    traceback each: they finish later on orbax's closed event loop, and their ``RuntimeError:
-    Event loop is closed`` reaches ``sys.unraisablehook`` (object None). Installs, once, a hook
-    that drops exactly those and passes every other report on."""
-    if getattr(sys.unraisablehook, "drops_abandoned_reads", False):
+def _abandoned_by_orbax(report) -> bool:
+    """Whether an unraisable report is one of the reads or writes orbax abandons when one array of a
+    checkpoint fails: a ``RuntimeError: Event loop is closed`` of one finishing later on orbax's
+    closed event loop (object None), or one of its coroutines destroyed at exit."""
+    closed_loop = (report.object is None and isinstance(report.exc_value, RuntimeError)
+                   and str(report.exc_value) == "Event loop is closed")
+    code = getattr(report.object, "cr_code", None)
+    return closed_loop or (code is not None and f"{os.sep}orbax{os.sep}" in code.co_filename)
+
+
+def _drop_abandoned_orbax_reports() -> None:
+    """Stops the reads and writes orbax abandons from printing a traceback each (a failed checkpoint
+    gives hundreds): installs, once, a ``sys.unraisablehook`` that drops exactly those and passes
+    every other report on."""
+    if getattr(sys.unraisablehook, "drops_abandoned_orbax_reports", False):
         return
     previous = sys.unraisablehook
 
     def hook(report) -> None:
-        abandoned = (report.object is None and isinstance(report.exc_value, RuntimeError)
-                     and str(report.exc_value) == "Event loop is closed")
-        if not abandoned:
+        if not _abandoned_by_orbax(report):
             previous(report)
 
-    hook.drops_abandoned_reads = True
+    hook.drops_abandoned_orbax_reports = True
     sys.unraisablehook = hook
 
 
-def _first_line(error: BaseException, limit: int = 160) -> str:
+def _root_cause(error: BaseException) -> BaseException:
+    """The innermost exception of ``error``'s chain (``__cause__`` or ``__context__``, repeatedly):
+    orbax wraps tensorstore's message, which names the file and the fault, in one that prints a
+    bound method."""
+    seen = {id(error)}
+    while (inner := error.__cause__ or error.__context__) is not None and id(inner) not in seen:
+        seen.add(id(inner))
+        error = inner
+    return error
+
+
+def _first_line(error: BaseException, limit: int = 400) -> str:
     """The first line of an error's message, at most ``limit`` characters."""
     text = str(error).strip().splitlines()[0] if str(error).strip() else "no message"
     return text if len(text) <= limit else text[: limit - 3] + "..."
@@ -622,7 +588,7 @@ def _first_line(error: BaseException, limit: int = 160) -> str:
 
 def restore_latest(run_dir: str | Path, state_template: TrainState) -> tuple[TrainState, float] | None:
     """The newest readable checkpointed state of a run and its train seconds, or None when it has
-    none (the rules: the module docstring, "Run directories").
+    none (the rules of restoring: docs/training.md).
 
     ``state_template`` gives the tree structure, shapes and dtypes (a freshly
     created state of the same config).
@@ -648,22 +614,59 @@ def _all_finite(tree: Any) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(tree)]))
 
 
+def _last_good(manager: ocp.CheckpointManager) -> str:
+    """Where training can resume from: ``"last good checkpoint: step N in DIR"``, or that there is none."""
+    step = manager.latest_step()
+    if step is None:
+        return f"no checkpoint was written before it in {manager.directory}"
+    return f"last good checkpoint: step {step} in {manager.directory}"
+
+
+@contextlib.contextmanager
+def _orbax_quiet() -> Iterator[None]:
+    """Holds back orbax's error log (a traceback per failed array, through absl's logger) for the
+    block: its failure reaches the caller as one exception."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def _save(manager: ocp.CheckpointManager, state: TrainState, train_seconds: float, config_json: dict) -> None:
+    """Checkpoints ``state``: ``NonFiniteLossError`` for non-finite parameters, ``CheckpointWriteError``
+    (one line: the step, the reason, the last good checkpoint) where it cannot be written."""
     step = int(state.step)
     if not bool(_all_finite(state.params)):
-        raise NonFiniteLossError(
-            f"non-finite parameters at step {step}; training stopped, last good checkpoint: "
-            f"step {manager.latest_step()} in {manager.directory}"
-        )
-    manager.save(
-        step,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            meta=ocp.args.JsonSave({"train_seconds": train_seconds, "config": config_json}),
-        ),
-        force=True,
-    )
-    manager.wait_until_finished()
+        raise NonFiniteLossError(f"non-finite parameters at step {step}; training stopped, {_last_good(manager)}")
+    try:
+        with _orbax_quiet():
+            manager.save(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state),
+                    meta=ocp.args.JsonSave({"train_seconds": train_seconds, "config": config_json}),
+                ),
+                force=True,
+            )
+            manager.wait_until_finished()
+    except MemoryError:
+        raise
+    except Exception as error:  # orbax and tensorstore raise many kinds for one failed write
+        raise CheckpointWriteError(
+            f"checkpoint step {step} could not be written to {manager.directory} ({_write_failure(error)}); "
+            f"training stopped, {_last_good(manager)}"
+        ) from error
+
+
+def _write_failure(error: BaseException) -> str:
+    """Why a checkpoint write failed, in words: the operating system's reason where tensorstore names
+    its error code (``[os_error_code='28']``: "No space left on device"), else the error's first line."""
+    cause = _root_cause(error)
+    code = re.search(r"os_error_code='(\d+)'", str(cause))
+    return f"{os.strerror(int(code.group(1)))}, errno {code.group(1)}" if code else _first_line(cause)
 
 
 def _logged_step(line: str) -> int | None:
@@ -735,7 +738,8 @@ def run_training(
     progress: bool = True,
     description: str = "train",
 ) -> TrainingResult:
-    """Trains ``state`` to ``num_steps`` steps with checkpoints, log and progress bar; see the module docstring."""
+    """Trains ``state`` to ``num_steps`` steps with checkpoints, log and progress bar (the module docstring;
+    the rules: docs/training.md)."""
     if num_steps < 0 or checkpoint_every < 1 or log_every < 1:
         raise ValueError(
             f"num_steps={num_steps}, checkpoint_every={checkpoint_every}, log_every={log_every}: "
@@ -785,10 +789,8 @@ def _train_locked(state, step_fn, batches_fn, num_steps: int, run_dir: Path, con
         pending.clear()
         for s, stats in host:
             if not math.isfinite(stats["loss"]):
-                raise NonFiniteLossError(
-                    f"loss is {stats['loss']} at step {s}; training stopped, last good "
-                    f"checkpoint: step {manager.latest_step()} in {manager.directory}"
-                )
+                raise NonFiniteLossError(f"loss is {stats['loss']} at step {s}; training stopped, "
+                                         f"{_last_good(manager)}")
         last_step = host[-1][0] + 1
         means = {k: float(np.mean([stats[k] for _, stats in host])) for k in host[0][1]}
         now = seconds_before + time.perf_counter() - session_start

@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 from ssd_jax import __main__ as cli
+from ssd_jax import run_folder
 from ssd_jax.ssd.reconstruct import cylinder_template
 from ssd_jax.data import save
 from ssd_jax.ssd import config as ssd_config
@@ -24,10 +25,11 @@ def trained_run(tmp_path_factory):
     return folder, run
 
 
-def test_train_writes_a_resumable_run(trained_run):
+def test_train_writes_a_resumable_run_marked_as_this_programs(trained_run):
     _, run = trained_run
     assert (run / "config.json").is_file() and (run / "checkpoints").is_dir()
     assert json.loads((run / cli.CLI_FILE).read_text())["split"] == "known"
+    assert json.loads((run / run_folder.MARKER_FILE).read_text())["written_by"] == "ssd_jax"
 
 
 def test_render_writes_a_watertight_template_mesh(trained_run):

@@ -1,12 +1,15 @@
 """Command line: simulate a dataset and write it.
 
-    python -m ssd_jax.sim --out PATH [--preset paper|small|tiny] [--seed N]
-                          [--preview DIR] [--format npz|virdo]
+    python -m ssd_jax.sim [--debug] --out PATH [--preset paper|small|tiny] [--seed N]
+                                  [--preview DIR] [--format npz|virdo]
 
 Prints, per object, its Young's modulus, the range of its forces and
 deflections and the Chamfer x 1e3 between its nominal shape and its
 deformations (min / median / max: what answering with the nominal shape would
 score, so how hard the data is), then the wall time and peak memory of the run.
+An error of the input (``ssd_jax.console.USER_ERRORS``: an unwritable
+``--out``, say) is one line, ``error: ...``, with exit status 1; ``--debug``
+shows its traceback.
 """
 
 from __future__ import annotations
@@ -19,14 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
+from ssd_jax.console import bounded_int, one_line_output
 from ssd_jax.data import save
 from ssd_jax.scoring import nominal_shape_x1e3
 from ssd_jax.sim.dataset import PRESETS, simulate
 
 SUFFIXES = {"npz": (".npz",), "virdo": (".pickle", ".pkl")}
+MAX_SEED = 2**32 - 1
 
 
 def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
+    """The parsed command line; argparse's usage error (exit status 2) for a bad option."""
     parser = argparse.ArgumentParser(
         prog="python -m ssd_jax.sim", description=__doc__.splitlines()[0]
     )
@@ -35,10 +41,12 @@ def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="dataset size")
     parser.add_argument(
-        "--seed", default=0, type=int, help="random seed of load cases and sampling"
+        "--seed", default=0, type=bounded_int(0, MAX_SEED), help="random seed of load cases and sampling, "
+        f"0 <= N <= {MAX_SEED:,}"
     )
     parser.add_argument("--preview", type=Path, help="directory for PNG pictures of every object")
     parser.add_argument("--format", default="npz", choices=sorted(SUFFIXES), help="file format")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     arguments = parser.parse_args(argv)
     if arguments.out.suffix not in SUFFIXES[arguments.format]:
         parser.error(
@@ -49,7 +57,14 @@ def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Simulates, writes and describes the dataset; an input error ends in one line unless ``--debug``."""
     arguments = parse_arguments(argv)
+    with one_line_output(arguments.debug, "(python -m ssd_jax.sim --debug ... shows the traceback)"):
+        return simulate_and_write(arguments)
+
+
+def simulate_and_write(arguments: argparse.Namespace) -> int:
+    """The command's work: simulate, save, print the dataset's facts (and previews)."""
     start = time.perf_counter()
     dataset, simulations = simulate(arguments.preset, arguments.seed, progress=True)
     save(dataset, arguments.out)
