@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 
 from experiments import common
-from ssd_jax import methods, run_folder, scoring, sim, training
+from ssd_jax import methods, scoring, sim, training
 from ssd_jax.data import Dataset
 from ssd_jax.io import markdown_table, write_json, write_text
 from ssd_jax.ssd import model as ssd_model
@@ -99,8 +99,7 @@ BASE_SPLIT = "without_target"  # the base run's split, as its record names it
 def base_split(dataset: Dataset, target: int) -> common.NamedSplit:
     """Split ``without_target``: train = test = every scene of the objects other than ``target``
     (as ``known`` tests what it trained on)."""
-    others = Dataset(tuple(s for s in dataset if s.object_id != target))
-    return common.NamedSplit(BASE_SPLIT, {"target": target}, run_folder.data_fingerprint(dataset), others, others)
+    return common.make_split(BASE_SPLIT, dataset, target=target)
 
 
 def retraining_entry(out_dir: Path, identity: dict, method: str = "ssd") -> dict | None:
@@ -245,7 +244,8 @@ def run(k: int, target: int, split, split_name: str, options: dict, dataset: Dat
         entry = {**scoring.summary(per_scene, failures), "per_scene": per_scene, "failures": failures,
                  "num_test_scenes": len(scenes), "params": int(adapted.num_params),
                  "train_seconds": float(adapt_seconds), "epochs": 0, "preset": settings.preset.name,
-                 "run_dir": str(Path("..") / base_dir.name / "runs" / method)}
+                 "run_dir": str(Path("..") / base_dir.name / "runs" / method),
+                 "provenance": common.entry_provenance("experiments.adaptation", method)}
         document = {
             **adapt_identity, "units": scoring.UNITS, "methods": {method: entry},
             "adaptation": {"adapt_seconds": adapt_seconds, "base_train_seconds": float(base.train_seconds),

@@ -68,10 +68,10 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ssd_jax import methods, run_folder, scoring, sim, training
+from ssd_jax import methods, provenance, run_folder, scoring, sim, training
 from ssd_jax.console import bounded_int
 from ssd_jax.data import Dataset, Scene, load
-from ssd_jax.io import export_mesh, write_json, write_text
+from ssd_jax.io import export_mesh, read_json, write_json, write_text
 from ssd_jax.methods import TrainedModel
 
 METHODS = methods.names()
@@ -254,8 +254,8 @@ def harness_document(path: Path) -> dict | None:
     """The metrics document at ``path`` if it is one the harness writes (a JSON object with
     ``experiment`` and ``methods``), else None (missing, unreadable or something else)."""
     try:
-        document = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        document = read_json(path)
+    except (OSError, ValueError):
         return None
     if not isinstance(document, dict) or not isinstance(document.get("methods"), dict) \
             or "experiment" not in document:
@@ -269,9 +269,9 @@ def owned_files(out_dir: Path) -> set[str]:
     manifest = out_dir / MANIFEST_FILE
     if manifest.exists():
         try:
-            names = json.loads(manifest.read_text())["files"]
+            names = read_json(manifest)["files"]
             listed = set(names) if isinstance(names, list) else None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as error:
+        except (OSError, ValueError, KeyError, TypeError) as error:
             raise OutputConflictError(f"{manifest}: unreadable ({error!r}); the harness cannot tell "
                                       "its files from others: choose another --out") from None
         if listed is None:
@@ -508,6 +508,13 @@ def method_entry(model: TrainedModel, per_scene: list[dict], failures: list[dict
     return entry
 
 
+def entry_provenance(experiment_module: str, method: str) -> dict:
+    """The ``provenance`` of a method's entry made now by ``experiment_module`` (e.g.
+    "experiments.force_gen"): the commit and the fingerprint of the experiment's and the method's code
+    (``ssd_jax.provenance``), which ``experiments.report --check`` compares with the checkout's."""
+    return provenance.provenance(provenance.method_roots(experiment_module, method))
+
+
 @dataclasses.dataclass
 class MethodRun:
     """One method's outcome on one split: its metrics entry and its reconstructions by scene key."""
@@ -597,6 +604,8 @@ def _run_split_locked(experiment: str, split_name: str, split, settings: Setting
     check_output_folder(out_dir, identity, settings.methods, split.test.scenes, settings.fresh)
     kept = kept_methods(out_dir, identity, settings.methods)
     runs = {name: run_method(name, split, settings, out_dir, groups) for name in settings.methods}
+    for name, run in runs.items():
+        run.metrics["provenance"] = entry_provenance(f"experiments.{experiment}", name)
     metrics = {name: kept[name] if name in kept else runs[name].metrics
                for name in METHODS if name in kept or name in runs}
     meshes = {name: runs[name].meshes if name in runs else load_meshes(out_dir, metrics[name])

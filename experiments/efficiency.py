@@ -22,7 +22,6 @@ Writes ``results/efficiency/`` by default: ``metrics.json`` and ``table.md``.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ import jax
 
 from experiments import cli, common, tables
 from ssd_jax import methods, sim
-from ssd_jax.io import write_json, write_text
+from ssd_jax.io import read_json, write_json, write_text
 from ssd_jax.methods import ReconstructionFailure
 
 EXPERIMENT = "efficiency"
@@ -42,7 +41,7 @@ def find_runs(results_root: Path) -> list[dict]:
     """Every method run recorded under ``results_root``: one entry per (metrics.json, method)."""
     runs = []
     for path in sorted(Path(results_root).rglob("metrics.json")):
-        document = json.loads(path.read_text())
+        document = read_json(path)
         if document.get("experiment") not in SOURCE_PREFERENCE:
             continue
         for method, entry in document["methods"].items():
@@ -101,9 +100,11 @@ def measure_method(method: str, run: dict | None, settings: common.Settings, out
         data_path, split_name, options = sim.resolve_data_path(run["data"]), run["split"], run["options"]
         seed, run_dir, preset, source = run["seed"], Path(run["run_dir"]), run["preset"], run
     split = common.make_split(split_name, common.load_dataset(data_path), **options)
-    model = module.fit(split.train, run_dir, preset=preset, seed=seed,
-                       fresh=settings.fresh and source is None, progress=settings.progress,
-                       **common.device_options(settings))
+    if source is None:  # trained here: through the harness, so that the run carries its record
+        model, _ = common.fit_method(module, split, settings, run_dir, preset=preset)
+    else:
+        model = module.fit(split.train, run_dir, preset=preset, seed=seed, fresh=False,
+                           progress=settings.progress, **common.device_options(settings))
     if source is not None and model.epochs != source["epochs"]:
         raise SystemExit(f"{method}: the checkpoint in {run_dir} has {model.epochs} epochs but "
                          f"{source['metrics']} recorded {source['epochs']}; rerun that experiment")
@@ -169,7 +170,8 @@ def main(argv: list[str] | None = None) -> dict:
         if run is None:
             print(f"{method}: no '{settings.preset.name}' run under {args.results}; training "
                   f"one on split 'known'")
-        methods[method] = measure_method(method, run, settings, out_dir, repeats)
+        methods[method] = {**measure_method(method, run, settings, out_dir, repeats),
+                           "provenance": common.entry_provenance("experiments.efficiency", method)}
     document = {
         "experiment": EXPERIMENT,
         "split": None,

@@ -27,13 +27,12 @@ is never typed by hand; a test checks that the README's table is this one.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from experiments import cli, paper_numbers, tables
 from experiments.common import EXPERIMENT_PRESETS, RESULTS_ROOT
 from ssd_jax import provenance
-from ssd_jax.io import markdown_table, write_text
+from ssd_jax.io import markdown_table, read_json, write_text
 
 REPORT_NAME = "REPORT.md"
 COMMITTED_RESULTS = Path("docs/results")
@@ -49,7 +48,7 @@ def find_documents(results_root: Path) -> list[tuple[Path, dict]]:
     """(path relative to ``results_root``, document) of every metrics.json, sorted by path."""
     found = []
     for path in sorted(Path(results_root).rglob("metrics.json")):
-        found.append((path.relative_to(results_root), json.loads(path.read_text())))
+        found.append((path.relative_to(results_root), read_json(path)))
     return found
 
 
@@ -308,7 +307,7 @@ def stale_results(results_root: Path) -> list[str]:
     """'<file> [<method>]: <why>' for every result JSON under ``results_root`` made by other code."""
     stale = []
     for path in sorted(Path(results_root).rglob("*.json")):
-        document = json.loads(path.read_text())
+        document = read_json(path)
         for covered, record in provenance_records(path, document).items():
             why = provenance.staleness(record)
             if why is not None:

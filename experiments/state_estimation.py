@@ -291,6 +291,7 @@ def run_locked(split, levels: Sequence[str], noise: float, identity: dict, setti
     metrics, estimates = dict(kept), {}
     for name in settings.methods:
         metrics[name], estimates[name] = run_method(name, split, levels, observed, settings, out_dir)
+        metrics[name]["provenance"] = common.entry_provenance("experiments.state_estimation", name)
     drawn = min(settings.preset.figure_scenes, len(scenes))
     for name in kept:  # the kept methods' estimates of the drawn scenes, so that every figure shows them all
         estimates[name] = kept_estimates(name, metrics[name], out_dir, scenes[:drawn], observed)

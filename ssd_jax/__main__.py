@@ -73,6 +73,7 @@ import numpy as np
 from ssd_jax import distributed, host_memory, methods, run_folder, scoring, viewer
 from ssd_jax.console import USER_ERRORS, bounded_int, one_line, one_line_output
 from ssd_jax.io import export_mesh, read_json, write_json, written_by_export_mesh
+from ssd_jax.data.ply import read_ply_vertices
 
 CLI_FILE = run_folder.RECORD_FILE
 METRICS_FILE = "metrics.json"
@@ -362,9 +363,7 @@ def _read_observed(path: Path) -> np.ndarray:
                "observed cloud may have")
     try:
         if path.suffix == ".ply":
-            import trimesh
-
-            return np.asarray(trimesh.load(path, process=False).vertices)
+            return read_ply_vertices(path)
         return np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.loadtxt(path, ndmin=2)
     except (ValueError, OSError, EOFError, AttributeError, KeyError, IndexError) as error:
         refuse(f"--points {path}: not a .ply point cloud, a .npy array or a text file of rows 'x y z' ({error})")
@@ -393,9 +392,15 @@ def command_estimate(args: argparse.Namespace) -> None:
     observed = _load_observed(Path(args.points))
     _check_query(_training_range(recorded, run_dir), run_dir, args.object, None, force)
     method = methods.get(recorded["method"])
+    strategies = getattr(method, "ESTIMATE_STRATEGIES", {})
+    if args.strategy is not None and args.strategy not in strategies:
+        refuse(f"--strategy {args.strategy}: {recorded['method']} has "
+               + (f"the strategies {', '.join(strategies)}" if strategies else "no named strategies"))
+    chosen = {} if args.strategy is None else {"strategy": args.strategy}
     model = _naming_invalid_json(run_dir, lambda: method.load(run_dir))
     start = time.perf_counter()
-    shape = methods.finite_or_failure(method.estimate(model, args.object, force, observed), args.object, None)
+    shape = methods.finite_or_failure(method.estimate(model, args.object, force, observed, **chosen), args.object,
+                                      None)
     seconds = time.perf_counter() - start
     if isinstance(shape, methods.ReconstructionFailure):
         refuse(f"no estimate for object {args.object}: {shape.reason}; {_kept_or_not(out)}")
@@ -518,6 +523,9 @@ def main(argv: list[str] | None = None) -> None:
     estimate.add_argument("--points", required=True, help=".ply, .npy or text file of (N, 3) observed points")
     estimate.add_argument("--out", required=True, help="output .ply")
     estimate.add_argument("--overwrite", action="store_true", help="replace an --out that ssd_jax did not write")
+    estimate.add_argument("--strategy", default=None,
+                          help="a named estimate strategy of the run's method (SSD: anchored, template; default: "
+                               "the method's first)")
     estimate.set_defaults(handler=command_estimate)
 
     view = commands.add_parser("view", help="serve the interactive viewer of an SSD run (viser, in the browser)")

@@ -50,7 +50,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from ssd_jax.io import write_text
+from ssd_jax.io import read_json, write_text
 
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.jsonl"
@@ -335,9 +335,9 @@ def load_saved_config(run_dir: str | Path) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no saved config (is {run_dir} a training run?)")
     try:
-        saved = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise RunDirectoryError(f"{path}: not valid JSON ({error})") from None
+        saved = read_json(path)
+    except ValueError as error:
+        raise RunDirectoryError(str(error)) from None
     if not isinstance(saved, dict):
         raise RunDirectoryError(f"{path}: expected a JSON object, got {type(saved).__name__}")
     return saved

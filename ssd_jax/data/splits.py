@@ -13,7 +13,9 @@ function of the dataset and its options, deterministic for a seed:
                  (chosen by ``seed``) stay in train
 
 Nominal shapes are always in train (``known`` also tests them). Scenes keep
-the dataset's order.
+the dataset's order. One more split is no table of the paper and not in
+``NAMES``: ``without_target`` (train = test = every scene of the objects
+other than ``target``), the base run an adaptation to ``target`` starts from.
 
 ``validation(name, train, **options) -> Split(train, validation)`` carves
 validation scenes out of a split's *training* set by the split's own rule, so
@@ -153,6 +155,13 @@ def k_deformed(dataset: Dataset, k: int, target: int = DEFAULT_TARGET, seed: int
     return _by_keys(dataset, {s.key for i, s in enumerate(deformed) if i not in kept})
 
 
+def without_target(dataset: Dataset, target: int = DEFAULT_TARGET) -> Split:
+    """Train = test = every scene of the objects other than ``target`` (an adaptation's base run)."""
+    _target_deformations(dataset, target)
+    others = Dataset(tuple(s for s in dataset if s.object_id != target))
+    return Split(train=others, test=others)
+
+
 _SPLITS: dict[str, Callable[..., Split]] = {
     "known": known,
     "random": random,
@@ -163,6 +172,7 @@ _SPLITS: dict[str, Callable[..., Split]] = {
     "k_deformed": k_deformed,
 }
 NAMES = tuple(_SPLITS)
+_SPLITS["without_target"] = without_target  # not a table of the paper: left out of NAMES
 
 
 def _direction_validation(train: Dataset, num_withheld: int) -> Split:
@@ -216,7 +226,7 @@ def make(name: str, dataset: Dataset, **options) -> Split:
     (num_withheld), no_deformed (target), k_deformed (k, target, seed).
     """
     if name not in _SPLITS:
-        raise DataError(f"unknown split {name!r}; valid splits: {', '.join(NAMES)}")
+        raise DataError(f"unknown split {name!r}; valid splits: {', '.join(_SPLITS)}")
     split_fn = _SPLITS[name]
     parameters = list(inspect.signature(split_fn).parameters.values())[1:]
     accepted = [p.name for p in parameters]

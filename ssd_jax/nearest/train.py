@@ -11,16 +11,15 @@ written, and a directory holding another method's run (checkpoints, or a ``confi
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
 from ssd_jax import retrieval, training
 from ssd_jax.data import DataError, Dataset
-from ssd_jax.io import write_json
 from ssd_jax.methods import TrainedModel
 from ssd_jax.nearest.config import NearestConfig
 from ssd_jax.retrieval import SceneRecords
+from ssd_jax.io import read_json, write_json
 
 CONFIG_FILE = "config.json"
 
@@ -62,7 +61,7 @@ def fit_records(train: Dataset, out_dir: str | Path, config: NearestConfig) -> T
 def load_run(out_dir: str | Path) -> TrainedModel:
     """A run written by ``fit_records``."""
     out_dir = Path(out_dir)
-    record = json.loads((out_dir / CONFIG_FILE).read_text())
+    record = read_json(out_dir / CONFIG_FILE)
     config = NearestConfig(**record["nearest"])
     return trained_model(retrieval.load_records(out_dir / retrieval.RECORDS_FILE), config,
                          float(record["build_seconds"]), out_dir)

@@ -315,7 +315,7 @@ def train_ssd(
     parallelism").
 
     The run directory is locked while it trains, and a run found there is
-    resumed only with the same config and data (``ssd_jax.training``, "Run
+    resumed only with the same config and data (docs/training.md, "Run
     directories"); nothing is written into it before that is checked.
     """
     check_training_set(dataset)

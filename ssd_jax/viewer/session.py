@@ -17,7 +17,6 @@ file at fault.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from types import ModuleType
 from typing import Sequence
@@ -30,6 +29,7 @@ from ssd_jax import methods
 from ssd_jax.data import DataError, Dataset, Scene, load, splits
 from ssd_jax.data.packing import pad_contacts
 from ssd_jax.ssd.reconstruct import nominal_contact, render_vertices, subsample_contact, template_of
+from ssd_jax.io import read_json
 
 CLI_FILE = "cli.json"  # what ``python -m ssd_jax train`` records in a run: method, data, split, options
 
@@ -165,7 +165,7 @@ def read_cli_record(run_dir: Path) -> dict | None:
     if not path.exists():
         return None
     try:
-        record = json.loads(path.read_text())
+        record = read_json(path)
     except (OSError, ValueError) as error:
         raise ViewError(f"{path}: unreadable ({error})") from None
     if not isinstance(record, dict) or "method" not in record:

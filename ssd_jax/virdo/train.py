@@ -59,13 +59,13 @@ import optax
 from ssd_jax import training
 from ssd_jax.chamfer import one_way
 from ssd_jax.data import DataError, Dataset, Scene
-from ssd_jax.io import write_json
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.virdo import model
 from ssd_jax.virdo.config import RenderConfig, VirdoConfig, from_dict, to_dict
 from ssd_jax.virdo.data import PackedScenes, SceneBatch, pack, scene_batch, surface_first
 from ssd_jax.virdo.loss import main_loss, pretrain_loss
 from ssd_jax.virdo.reconstruct import render_nominal
+from ssd_jax.io import read_json, write_json
 
 PRETRAIN_PARTS = ("object_codes", "object_net")
 MAIN_PARTS = ("force_net", "deform_net")
@@ -230,7 +230,7 @@ def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run
         stop_path.unlink(missing_ok=True)
     total_epochs = stage.epochs
     if stop_path.exists():  # a run that stopped early stays stopped
-        total_epochs = json.loads(stop_path.read_text())["epochs"]
+        total_epochs = read_json(stop_path)["epochs"]
     check_every = stage.validate_every if stage.stop_chamfer is not None else None
     epochs_done = 0
     while True:
@@ -401,9 +401,9 @@ def _read_summary(run_dir: Path) -> tuple[dict, VirdoConfig]:
     if not path.exists():
         raise FileNotFoundError(f"{path}: missing (not a finished VIRDO run)")
     try:
-        summary = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise training.RunDirectoryError(f"{path}: not valid JSON ({error})") from None
+        summary = read_json(path)
+    except ValueError as error:
+        raise training.RunDirectoryError(str(error)) from None
     missing = [key for key in SUMMARY_FIELDS if not isinstance(summary, dict) or key not in summary]
     if missing:
         raise training.RunDirectoryError(f"{path}: missing field(s) {', '.join(missing)}")
