@@ -6,7 +6,8 @@ and per region, with figures of where the template's vertices land.
                                    [--out DIR] [--quiet]
 
 ``--run`` is a trained run folder: a harness run (``results/<experiment>/<name>/runs/<method>``,
-whose data, split and options are read from the ``metrics.json`` two folders up) or a
+whose data, split, options and sample count are read from the ``metrics.json`` two folders up,
+the first three replaced by the run's ``cli.json`` where it has one) or a
 ``python -m ssd_jax train`` run (its ``cli.json``). ``--data``, ``--split`` and ``--option``
 override what the run records, and are needed where it records nothing. The method is the
 record's, else the run folder's name. Default ``--out``: ``DIR/diagnosis``.
@@ -25,8 +26,8 @@ What is measured, per scene (every number in Chamfer x 1e3 units unless it is a 
   (unsquared, normalised units); ``recall`` and ``precision``: the shares within
   ``scoring.FSCORE_TAUS[0]``;
 * per region, the same numbers over the GT points and the mesh samples that lie in it;
-* ``sampling_floor``: the same numbers for ``--points`` of the GT's own points against the rest
-  (``sampling_floor``): what a perfect mesh scores, the samples' spacing alone;
+* ``sampling_floor``: the same numbers for ``--points`` of the GT's own points against the
+  rest: what a perfect mesh scores, the samples' spacing alone (its accuracy a little high);
 * for SSD, the same numbers for the template projected onto the GT (``projected_template``:
   every template vertex moved to its nearest GT surface point, the faces kept): the error SSD's
   design leaves with an exact closest-point field OD, up to the GT cloud's spacing;
@@ -72,7 +73,7 @@ from typing import Sequence
 import numpy as np
 
 from experiments import cli, common
-from ssd_jax import methods, scoring, sim
+from ssd_jax import methods, provenance, scoring, sim
 from ssd_jax.chamfer import nearest_distances_kdtree
 from ssd_jax.data import Dataset, Scene
 from ssd_jax.io import markdown_table, read_json, write_json, write_text
@@ -845,6 +846,7 @@ def diagnose(run_dir: Path, source: RunSource, scene_sets: Sequence[str], out_di
             **template.facts(), "objects": template_coverage(frames, dataset, template.radius, template.height)},
         "sets": sets,
         "figures": [path.relative_to(out_dir).as_posix() for path in figure_paths],
+        "provenance": provenance.provenance(("experiments.diagnose", methods.REGISTRY[source.method])),
     }
     write_json(document, out_dir / JSON_FILE)
     write_text(render_markdown(document, dataset), out_dir / TABLE_FILE)
