@@ -17,13 +17,16 @@ from __future__ import annotations
 import sys
 from typing import Callable
 
+from ssd_jax import host_memory
 from ssd_jax.console import one_line_output
 
 DEBUG_FLAG = "--debug"
 
 
 def run(main: Callable[[list[str]], object], argv: list[str] | None = None) -> None:
-    """Calls ``main(argv)`` (default: the process's arguments, ``--debug`` removed) the module docstring's way."""
+    """Applies the host allocator setting (``ssd_jax.host_memory``), then calls ``main(argv)`` (default:
+    the process's arguments, ``--debug`` removed) the module docstring's way."""
     argv = list(sys.argv[1:] if argv is None else argv)
     with one_line_output(DEBUG_FLAG in argv, f"(add {DEBUG_FLAG} for the traceback)"):
+        host_memory.retain_freed_buffers()
         main([arg for arg in argv if arg != DEBUG_FLAG])
