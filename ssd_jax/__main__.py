@@ -83,6 +83,8 @@ MAX_CONTACT_FILE_BYTES = 16 * 2**20  # a contact file larger than this is refuse
 MAX_CONTACT_POINTS = 100_000
 MAX_DEVICES = 65_536  # --devices N: at most this many local devices
 MAX_OBSERVED_FILE_BYTES = 256 * 2**20  # an observed cloud larger than this is refused before it is read
+OBSERVED_WARNED_REACH = 0.1  # normalised units past the frame beyond which observed points are warned about
+OBSERVED_REFUSED_REACH = 1.0  # ... and refused: a cloud in other units than the data's normalised frame
 SHAPE_REACH_WARNING = 0.1  # a rendered shape reaching this far past the frame [-1, 1]^3 is warned about
 
 
@@ -381,6 +383,16 @@ def _load_observed(path: Path) -> np.ndarray:
     bad = int(np.sum(~np.all(np.isfinite(observed), axis=1)))
     if bad:
         refuse(f"{path}: {bad} of {len(observed)} observed points have a NaN/inf coordinate")
+    reach = methods.outside_frame(observed)
+    frame = f"[-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3"
+    if reach > OBSERVED_REFUSED_REACH:
+        refuse(f"{path}: observed points reach {reach:.4g} past the data's normalised frame {frame} (largest "
+               f"|coordinate| {float(np.max(np.abs(observed))):.4g}); give them in the normalised frame, not in "
+               "metres or millimetres")
+    if reach > OBSERVED_WARNED_REACH:
+        far = int(np.sum(np.max(np.abs(observed), axis=1) > methods.FRAME_HALF_WIDTH + OBSERVED_WARNED_REACH))
+        warn(f"{path}: {far} of {len(observed)} observed points lie more than {OBSERVED_WARNED_REACH:g} outside "
+             f"the data's normalised frame {frame} (up to {reach:.3g} past it)")
     return observed
 
 

@@ -21,7 +21,7 @@ import trimesh
 from experiments import object_gen
 from ssd_jax import __main__ as cli
 from ssd_jax import methods, run_folder, scoring
-from ssd_jax.data import DataError, Dataset, load, save
+from ssd_jax.data import DataError, Dataset, load, partial, save
 from tests.helpers import make_dataset
 
 OBJECT_IDS = {0: 3, 1: 17}
@@ -276,8 +276,6 @@ def test_smaller_cases_a_data_error_exits_1_without_a_traceback(trained, tmp_pat
 
 def observed_ply(trained, path: Path) -> tuple[Path, np.ndarray]:
     """A camera's view of object 3's first deformed scene, as a PLY point cloud; (path, that scene's force)."""
-    from ssd_jax.data import partial
-
     scene = trained.dataset.deformed(3)[0]
     trimesh.PointCloud(partial.observe(scene, "camera")).export(path)
     return path, scene.force
@@ -359,3 +357,30 @@ def test_train_refuses_a_folder_of_another_methods_run(trained, run_copy, capsys
     assert code == f"error: --out {run_copy}: holds a ssd run ({run_copy / 'cli.json'}); choose another directory " \
                    "for nearest"
     assert (run_copy / "cli.json").read_bytes() == before
+
+
+def test_estimate_refuses_observed_points_in_other_units_and_keeps_the_previous_ply(trained, previous_ply,
+                                                                                    tmp_path, capsys):
+    path, before = previous_ply
+    scene = trained.dataset.deformed(3)[0]
+    in_millimetres = tmp_path / "seen_mm.npy"
+    np.save(in_millimetres, partial.observe(scene, "camera") * 1e6)  # the issue's report: a cloud at 1e6 scale
+    code, _ = refusal(capsys, ["estimate", "--run", str(trained.run), "--object", "3", "--force", "0", "1", "0",
+                               "--points", str(in_millimetres), "--out", str(path)])
+    assert code.startswith(f"error: {in_millimetres}: observed points reach ")
+    assert "past the data's normalised frame [-1, 1]^3" in code and "not in metres or millimetres" in code
+    assert path.read_bytes() == before
+
+
+def test_estimate_warns_about_observed_points_a_little_outside_the_frame(trained, tmp_path, capsys):
+    scene = trained.dataset.deformed(3)[0]
+    points = partial.observe(scene, "camera")
+    points[:2] = [[1.3, 0.0, 0.0], [0.0, -1.2, 0.0]]  # two strays 0.3 and 0.2 past the frame
+    strays = tmp_path / "strays.npy"
+    np.save(strays, points)
+    cli.main(["estimate", "--run", str(trained.run), "--object", "3", "--force", *map(str, scene.force),
+              "--points", str(strays), "--out", str(tmp_path / "e.ply")])
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning")]
+    assert warnings == [f"warning: {strays}: 2 of {len(points)} observed points lie more than 0.1 outside the "
+                        "data's normalised frame [-1, 1]^3 (up to 0.3 past it)"]
+    assert (tmp_path / "e.ply").exists()
