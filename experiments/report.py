@@ -248,8 +248,12 @@ def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
 
     lines = []
     for path, document in select(found, "state_estimation"):
-        table = state_estimation.render_table(document).split("\n", 1)[1]  # without its title
-        lines += [f"## State estimation, {document['split']} split (`{path.parent}`)\n", table]
+        lines.append(f"## State estimation, {document['split']} split (`{path.parent}`)\n")
+        if not all("strategies" in entry for entry in document["methods"].values()):
+            lines.append("Written before estimates were reported per strategy: its table is in its own "
+                         f"`{path.parent / 'table.md'}`; `python -m experiments.state_estimation` writes it anew.\n")
+            continue
+        lines.append(state_estimation.render_table(document).split("\n", 1)[1])  # without its title
     methods_order = list(adaptation.DISPLAY)
     adapted = sorted(select(found, "object_gen_adapt"),
                      key=lambda item: (methods_order.index(adaptation.adapted_method(item[1])),
