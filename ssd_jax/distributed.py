@@ -30,6 +30,7 @@ import dataclasses
 import os
 import sys
 import threading
+import time
 from typing import Mapping, NoReturn
 
 import jax
@@ -44,6 +45,7 @@ CPU_COLLECTIVES = "gloo"
 DEFAULT_INITIALIZATION_TIMEOUT = 60  # seconds a process waits for the whole job to join
 MAX_INITIALIZATION_TIMEOUT = 24 * 3600
 JOIN_GRACE_SECONDS = 5  # JAX's own deadline comes this much after ours, so that ours ends a failed join
+WAIT_SLICE_SECONDS = 0.1  # the main thread wakes this often while the join runs
 MAX_PORT = 65_535
 INTERRUPTED = 130  # the exit status of a join Ctrl-C ends (128 + SIGINT)
 
@@ -171,9 +173,13 @@ def initialize(settings: ClusterSettings) -> None:
     where = settings.coordinator_address or "the scheduler's coordinator"
     outcome: dict = {}
     thread = threading.Thread(target=_join, args=(settings, outcome), name="join the job", daemon=True)
+    deadline = time.monotonic() + settings.initialization_timeout
     try:
         thread.start()
-        thread.join(settings.initialization_timeout)
+        while thread.is_alive() and time.monotonic() < deadline:
+            # short waits: the kernel may deliver SIGINT to the joining thread, and the main thread
+            # runs Python's handler only when it wakes
+            thread.join(min(WAIT_SLICE_SECONDS, max(0.0, deadline - time.monotonic())))
     except KeyboardInterrupt:
         _end_at_once(f"interrupted while joining the job at {where}", INTERRUPTED)
     if thread.is_alive():
