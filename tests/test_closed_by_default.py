@@ -1,4 +1,4 @@
-"""Issue 37's run-folder cases (3, 4, 8, 9) and issue 33's "one kind of run folder", reproduced.
+"""Run folders closed by default (claiming, --out, one-line failures, nothing left behind) and one kind of run folder.
 
 One SSD run is trained, by the experiments' harness (``force_gen --split
 random --preset smoke``) on hand-made spheres (2 objects x 3 forces): the
@@ -57,7 +57,7 @@ def refusal(capsys, argv: list[str]) -> tuple[int | str, str]:
 HINT = "(python -m ssd_jax --debug {} ... shows the traceback)"
 
 
-# ---------------------------------------------------------------- one kind of run folder (issue 33, item 6)
+# ---------------------------------------------------------------- one kind of run folder
 
 
 def test_a_harness_run_is_read_by_render_estimate_and_evaluate_with_no_extra_flags(harness, tmp_path, capsys):

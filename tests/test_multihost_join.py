@@ -1,4 +1,4 @@
-"""Issue 37, case 5: a multi-process join that cannot complete ends in one line, on time, and Ctrl-C ends it.
+"""A multi-process join that cannot complete ends in one line, on time, and Ctrl-C ends it.
 
 The report: ``train --coordinator-address 127.0.0.1:12399 --num-processes 2
 --process-id 1`` with nothing listening ignored SIGINT, ran about 307 s and

@@ -1,4 +1,4 @@
-"""Issue 33: ``object_gen --adapt --out X`` writes X (it wrote ``X_adapt``), and its base run is a run folder
+"""``object_gen --adapt --out X`` writes X, and its base run is a run folder
 the commands of ``python -m ssd_jax`` read.
 
 The method is the analytic stand-in of tests/experiments/test_experiments.py and

@@ -1,4 +1,4 @@
-"""Issue 37, case 2: the harness deletes and overwrites only its own files inside its own folder.
+"""The harness deletes and overwrites only its own files inside its own folder.
 
 The report: after ``force_gen --preset smoke --split random --out out``,
 ``"meshes/ssd/../../../victim.txt"`` appended to ``files`` in
