@@ -56,7 +56,7 @@ def test_setup_block_is_install_main_job_tests_and_ci_runs_it():
     assert lines[1].split("#")[0].split() == ["python", "-m", "experiments.force_gen", "--split", "highest"]
     assert lines[2].split("#")[0].split() == ["python", "-m", "pytest", "-q"]
     ci = (ROOT / ".ci" / "run").read_text()
-    assert 'eval "$install"' in ci and 'eval "$tests"' in ci
+    assert 'eval "$install"' in ci and ci.rstrip().endswith("python -m pytest -q")
 
 
 def test_no_dated_measurement_in_docstrings_or_comments():
