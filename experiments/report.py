@@ -300,7 +300,7 @@ def runs_table(found: list[tuple[Path, dict]]) -> str:
 
 
 def provenance_records(path: Path, document: dict) -> dict[str, dict | None]:
-    """The provenance records of one result JSON, by what they cover ('ssd', 'virdo', ... or 'benchmark')."""
+    """The provenance records of one result JSON, by what they cover (a method's name, or 'file')."""
     if path.name == "metrics.json" and isinstance(document.get("methods"), dict):
         return {name: entry.get("provenance") if isinstance(entry, dict) else None
                 for name, entry in document["methods"].items()}
