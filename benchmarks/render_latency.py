@@ -32,7 +32,8 @@ from skimage import measure
 
 from benchmarks.common import machine_info, markdown_table, ssd_render_flops, time_call, write_json
 from ssd_jax import host_memory
-from ssd_jax.ssd.reconstruct import cylinder_template, render_vertices
+from ssd_jax.ssd.reconstruct import render_vertices
+from ssd_jax.ssd.template import cylinder_template
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.virdo import config as virdo_config

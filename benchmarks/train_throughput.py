@@ -63,7 +63,7 @@ from ssd_jax import host_memory, training
 from ssd_jax.chamfer import one_way
 from ssd_jax.data import Dataset, load
 from ssd_jax.ssd import config as ssd_config
-from ssd_jax.ssd.reconstruct import template_of
+from ssd_jax.ssd.template import object_templates, stacked_rows
 from ssd_jax.ssd import train as ssd_train
 from ssd_jax.virdo import config as virdo_config
 from ssd_jax.virdo import data as virdo_data
@@ -113,14 +113,13 @@ def bench_ssd(dataset: Dataset, preset: str, repeats: int, reference_gflops: flo
     config = ssd_config.preset(preset)
     patches = ssd_train.trivial_contacts(dataset, config)
     scenes = ssd_train.scene_arrays(dataset, patches, config)
-    template = template_of(config)
-    template_vertices = jnp.asarray(template.vertices, jnp.float32)
+    template_rows = jax.device_put(stacked_rows(object_templates(dataset, config), dataset.num_objects))
     pool = ssd_train.epoch_pool(dataset, config)
     steps_per_epoch, num_steps = ssd_train.schedule(len(pool), config)
 
     def batch_of_step(step: int) -> dict:
         index = ssd_train.batch_indices(step, pool, config)
-        return {"scenes": scenes, "template": template_vertices, "index": index}
+        return {"scenes": scenes, "template": template_rows, "index": index}
 
     state = ssd_train.fresh_state(config, dataset.num_objects, num_steps)
     params = state.params

@@ -326,13 +326,17 @@ def group_summary(measures: Sequence[SceneMeasure]) -> dict:
             "regions": regions, "vertices": vertex_regions(measures)}
 
 
-def template_coverage(frames: dict[int, RegionFrame], dataset: Dataset, radius: float, height: float) -> dict:
-    """Per object: its nominal extent and the share of its nominal surface outside the template."""
+def template_coverage(frames: dict[int, RegionFrame], dataset: Dataset, template: Template) -> dict:
+    """Per object: its nominal extent and the share of its nominal surface outside its template."""
     coverage = {}
     for object_id in frames:
         scenes = [s for s in dataset if s.object_id == object_id]
         surface = next((s for s in scenes if s.is_nominal), scenes[0]).surface.astype(np.float64)
-        outside = (np.hypot(surface[:, 0], surface[:, 1]) > radius) | (np.abs(surface[:, 2]) > height / 2)
+        if template.kind == "cylinder":
+            outside = ((np.hypot(surface[:, 0], surface[:, 1]) > template.radius)
+                       | (np.abs(surface[:, 2]) > template.height / 2))
+        else:
+            outside = ~template.meshes[object_id].contains(surface)
         coverage[str(object_id)] = {
             "low": surface.min(axis=0).tolist(), "high": surface.max(axis=0).tolist(),
             "max_radial": float(np.hypot(surface[:, 0], surface[:, 1]).max()),
@@ -409,8 +413,9 @@ def resolve_source(run_dir: Path, data: Path | None, split: str | None, options:
 
 
 def measure_scenes(module, model, scenes: Sequence[Scene], frames: dict[int, RegionFrame], num_points: int,
-                   from_cap: np.ndarray | None, progress: bool) -> tuple[list[SceneMeasure], list[dict]]:
-    """(measures, failures) of a method's reconstructions of ``scenes``."""
+                   template: Template | None, progress: bool) -> tuple[list[SceneMeasure], list[dict]]:
+    """(measures, failures) of a method's reconstructions of ``scenes`` (``template``: SSD's, whose
+    cap vertices are marked)."""
     outputs, _ = common.reconstruct_scenes(module, model, scenes, progress)
     measures, failures = [], []
     for scene, output in zip(scenes, outputs):
@@ -419,6 +424,7 @@ def measure_scenes(module, model, scenes: Sequence[Scene], frames: dict[int, Reg
             failures.append({**key, "reason": output.reason})
             continue
         try:
+            from_cap = None if template is None else template.caps(scene.object_id)
             measures.append(measure_scene(output, scene, frames[scene.object_id], num_points,
                                           scoring.EVAL_SEED, from_cap))
         except ValueError as error:
@@ -428,39 +434,48 @@ def measure_scenes(module, model, scenes: Sequence[Scene], frames: dict[int, Reg
 
 @dataclasses.dataclass(frozen=True)
 class Template:
-    """SSD's cylinder template: its mesh, radius and height."""
+    """SSD's templates (``ssd_jax.ssd.template``): each object's mesh, the kind and its size."""
 
-    mesh: object  # trimesh.Trimesh
-    radius: float
-    height: float
+    meshes: dict  # object id -> trimesh.Trimesh
+    kind: str  # "cylinder" or "envelope"
+    radius: float  # the cylinder's (cylinder only)
+    height: float  # the cylinder's (cylinder only)
+    offset: float  # the envelope's distance from the nominal surface (envelope only)
 
-    @property
-    def vertices(self) -> np.ndarray:
-        return np.asarray(self.mesh.vertices, np.float64)
+    def vertices(self, object_id: int) -> np.ndarray:
+        return np.asarray(self.meshes[object_id].vertices, np.float64)
+
+    def caps(self, object_id: int) -> np.ndarray | None:
+        """(V,) bool: the object's template vertices on a cylinder cap; None for an envelope."""
+        if self.kind != "cylinder":
+            return None
+        return template_caps(self.vertices(object_id), self.radius, self.height)
 
     def facts(self) -> dict:
-        return {"radius": self.radius, "height": self.height, "vertices": int(len(self.mesh.vertices))}
+        size = ({"radius": self.radius, "height": self.height} if self.kind == "cylinder"
+                else {"offset": self.offset})
+        return {"kind": self.kind, **size,
+                "vertices": {str(o): int(len(m.vertices)) for o, m in sorted(self.meshes.items())}}
 
 
 def ssd_template(model) -> Template | None:
-    """The template of an SSD model; None for another method."""
+    """The templates of an SSD model; None for another method."""
     if model.method != "ssd":
         return None
-    from ssd_jax.ssd.reconstruct import template_of
-
     config = model.config
-    return Template(template_of(config), float(config.template_radius), float(config.template_height))
+    return Template(dict(model.extras["templates"]), config.template, float(config.template_radius),
+                    float(config.template_height), float(config.template_offset))
 
 
 def projected_template(template: Template, scene: Scene):
-    """The template with every vertex moved to its nearest GT surface point: what SSD would render
-    with an exact closest-point field (up to the GT cloud's spacing), its faces kept."""
+    """The object's template with every vertex moved to its nearest GT surface point: what SSD would
+    render with an exact closest-point field (up to the GT cloud's spacing), its faces kept."""
     import trimesh
     from scipy.spatial import cKDTree
 
     surface = np.asarray(scene.surface, np.float64)
-    _, nearest = cKDTree(surface).query(template.vertices)
-    return trimesh.Trimesh(surface[nearest], np.asarray(template.mesh.faces), process=False)
+    _, nearest = cKDTree(surface).query(template.vertices(scene.object_id))
+    return trimesh.Trimesh(surface[nearest], np.asarray(template.meshes[scene.object_id].faces), process=False)
 
 
 def sampling_floor(scene: Scene, frame: RegionFrame, num_points: int, seed: int) -> SceneMeasure:
@@ -480,11 +495,11 @@ def sampling_floor(scene: Scene, frame: RegionFrame, num_points: int, seed: int)
 
 
 def projection_document(template: Template, scenes: Sequence[Scene], frames: dict[int, RegionFrame],
-                        num_points: int, from_cap: np.ndarray) -> tuple[dict, list[SceneMeasure]]:
+                        num_points: int) -> tuple[dict, list[SceneMeasure]]:
     """The set's and each object's ``group_summary`` of ``projected_template`` (the floor of the
     template's design: SSD's error with OD exact), and its measures."""
     measures = [measure_scene(projected_template(template, scene), scene, frames[scene.object_id], num_points,
-                              scoring.EVAL_SEED, from_cap) for scene in scenes]
+                              scoring.EVAL_SEED, template.caps(scene.object_id)) for scene in scenes]
     objects = sorted({m.key[0] for m in measures})
     return {"summary": group_summary(measures),
             "objects": {str(o): group_summary([m for m in measures if m.key[0] == o]) for o in objects}}, measures
@@ -515,7 +530,7 @@ def _project(points: np.ndarray, frame: dict) -> np.ndarray:
     return projected
 
 
-def landing_figure(measures: Sequence[SceneMeasure], dataset: Dataset, template: np.ndarray | None,
+def landing_figure(measures: Sequence[SceneMeasure], dataset: Dataset, template: Template | None,
                    path: Path) -> Path:
     """Per object its worst scene: front and side views of the GT points coloured by their distance
     to the mesh samples, the rendered vertices (or samples) overlaid as dots; for SSD a third
@@ -555,9 +570,10 @@ def landing_figure(measures: Sequence[SceneMeasure], dataset: Dataset, template:
             label = "" if m.key[1] is None else f" deform {m.key[1]}"
             axis.set_title(f"{_object_label(dataset, m.key[0])}{label}: {frame['name']}{stretch}"
                            + (f"   CD {cd:.3g}" if column == 0 else ""), fontsize=8, loc="left")
-        if template is not None and m.mesh is not None and len(template) == len(m.mesh.vertices):
+        heights = None if template is None else template.vertices(m.key[0])[:, 2]
+        if heights is not None and m.mesh is not None and len(heights) == len(m.mesh.vertices):
             axis = axes[row, 2]
-            axis.scatter(template[:, 2], m.mesh.vertex_t, s=0.3, c="0.2", alpha=0.3, linewidths=0)
+            axis.scatter(heights, m.mesh.vertex_t, s=0.3, c="0.2", alpha=0.3, linewidths=0)
             for bound in m.frame.bounds:
                 axis.axhline(bound, color="tab:blue", linestyle="--", linewidth=0.8)
             axis.set_ylim(-0.1, 1.1)
@@ -748,8 +764,11 @@ def render_markdown(document: dict, dataset: Dataset) -> str:
         lines.append(set_markdown(name, part, dataset) + "\n")
     template = document.get("template")
     if template:
-        lines += [f"## Template: cylinder radius {template['radius']:g}, z in +-{template['height'] / 2:g}, "
-                  f"{template['vertices']} vertices\n\n",
+        counts = template["vertices"]
+        counts = ", ".join(f"{c}" for c in counts.values()) if isinstance(counts, dict) else str(counts)
+        shape = (f"envelope at {template['offset']:g} from each nominal surface" if template.get("kind") == "envelope"
+                 else f"cylinder radius {template['radius']:g}, z in +-{template['height'] / 2:g}")
+        lines += [f"## Template: {shape}, {counts} vertices\n\n",
                   markdown_table(["object", "nominal x range", "y range", "z range", "largest radial",
                                   "surface outside template"],
                                  [[_object_label(dataset, int(o)), *(f"{c['low'][k]:.3f} .. {c['high'][k]:.3f}"
@@ -813,11 +832,10 @@ def diagnose(run_dir: Path, source: RunSource, scene_sets: Sequence[str], out_di
     model = module.load(run_dir)
     frames = object_frames(dataset, bounds)
     template = ssd_template(model)
-    from_cap = None if template is None else template_caps(template.vertices, template.radius, template.height)
     sets, figure_paths = {}, []
     for name in scene_sets:
         scenes = list((split.test if name == "test" else split.train).scenes)
-        measures, failures = measure_scenes(module, model, scenes, frames, source.num_points, from_cap, progress)
+        measures, failures = measure_scenes(module, model, scenes, frames, source.num_points, template, progress)
         sets[name] = set_document(measures, failures)
         measured = [s for s in scenes if s.key in {m.key for m in measures}]
         floor = [sampling_floor(s, frames[s.object_id], source.num_points, scoring.EVAL_SEED) for s in measured]
@@ -825,10 +843,9 @@ def diagnose(run_dir: Path, source: RunSource, scene_sets: Sequence[str], out_di
         projection = []
         if template is not None:
             sets[name]["template_projection"], projection = projection_document(
-                template, measured, frames, source.num_points, from_cap)
+                template, measured, frames, source.num_points)
         if measures:
-            figure_paths.append(landing_figure(measures, dataset, None if template is None else template.vertices,
-                                               out_dir / f"landing_{name}.png"))
+            figure_paths.append(landing_figure(measures, dataset, template, out_dir / f"landing_{name}.png"))
             figure_paths.append(density_figure(measures, dataset, out_dir / f"density_{name}.png",
                                                projection, floor))
     document = {
@@ -843,7 +860,7 @@ def diagnose(run_dir: Path, source: RunSource, scene_sets: Sequence[str], out_di
         "regions": {"names": list(REGION_NAMES), "bounds": list(bounds),
                     "axis": {str(o): f.axis for o, f in frames.items()}},
         "template": None if template is None else {
-            **template.facts(), "objects": template_coverage(frames, dataset, template.radius, template.height)},
+            **template.facts(), "objects": template_coverage(frames, dataset, template)},
         "sets": sets,
         "figures": [path.relative_to(out_dir).as_posix() for path in figure_paths],
         "provenance": provenance.provenance(("experiments.diagnose", methods.REGISTRY[source.method])),

@@ -93,16 +93,20 @@ def run(args: argparse.Namespace) -> dict:
                     fresh=settings.fresh, progress=settings.progress, **common.device_options(settings))
     wall = time.perf_counter() - started
     nominal = [s for s in carved.train if s.is_nominal]
-    scenes = list(carved.test) + nominal
+    deformed_train = [s for s in carved.train if not s.is_nominal]
+    scenes = list(carved.test) + nominal + deformed_train
     per_scene, failures = scoring.score_all(ssd.reconstruct(model, scenes), scenes, settings.preset.eval_points)
-    validation = scoring.summary([e for e in per_scene if e["deform_id"] is not None],
-                                 [f for f in failures if f["deform_id"] is not None])
+    validation_keys = {(s.object_id, s.deform_id) for s in carved.test}
+    groups = {"validation": lambda key: key in validation_keys,
+              "nominal_train": lambda key: key[1] is None,
+              "deformed_train": lambda key: key[1] is not None and key not in validation_keys}
+    summaries = {group: scoring.summary([e for e in per_scene if chosen((e["object_id"], e["deform_id"]))],
+                                        [f for f in failures if chosen((f["object_id"], f["deform_id"]))])
+                 for group, chosen in groups.items()}
     row = {
         "name": name, "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()},
         "preset": settings.preset.name, "split": args.split, "options": options, "seed": settings.seed,
-        "validation": validation,
-        "nominal_train": scoring.summary([e for e in per_scene if e["deform_id"] is None],
-                                         [f for f in failures if f["deform_id"] is None]),
+        **summaries,
         "num_train_scenes": len(carved.train), "num_validation_scenes": len(carved.test),
         "train_seconds": model.train_seconds, "epochs": model.epochs, "fit_wall_seconds": wall,
         "eval_points": settings.preset.eval_points,
@@ -117,13 +121,17 @@ def run(args: argparse.Namespace) -> dict:
 def ablation_table(path: Path) -> str:
     """Markdown of every row of an ablation log."""
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    header = ["setting", "epochs", "validation CD x 1e3", "F@0.01", "F@0.02", "normal consistency",
-              "nominal (train) CD x 1e3", "training s"]
+    header = ["setting", "seed", "epochs", "validation CD x 1e3", "F@0.01", "F@0.02", "normal consistency",
+              "nominal (train) CD x 1e3", "deformed (train) CD x 1e3", "F@0.01 (train)", "training s"]
     body = []
     for row in rows:
         cells = tables.metric_cells(row["validation"])
         nominal = row["nominal_train"]["cd_mean"]
-        body.append([row["name"], row["epochs"], *cells, "—" if nominal is None else f"{nominal:.4g}",
+        train = row.get("deformed_train", {})  # rows written before it have none
+        body.append([row["name"], row.get("seed", "—"), row["epochs"], *cells,
+                     "—" if nominal is None else f"{nominal:.4g}",
+                     "—" if train.get("cd_mean") is None else f"{train['cd_mean']:.4g}",
+                     "—" if "fscore" not in train else tables.fmt_mean_std(train["fscore"][scoring.tau_key(0.01)]),
                      f"{row['train_seconds']:.0f}"])
     first = rows[0] if rows else {}
     return (f"# SSD settings on validation scenes: split `{first.get('split')}`\n\n"
@@ -131,7 +139,8 @@ def ablation_table(path: Path) -> str:
             f"(`ssd_jax.data.splits.validation`): {first.get('num_validation_scenes')} scenes, trained on "
             f"{first.get('num_train_scenes')}; test scenes are never used. Metrics as the tables "
             f"({first.get('eval_points')} samples per mesh); the nominal column scores the training "
-            "set's nominal shapes (Table I's nominal cell).\n\n" + markdown_table(header, body))
+            "set's nominal shapes (Table I's nominal cell), the deformed (train) columns its deformed "
+            "scenes (Table I's known cell).\n\n" + markdown_table(header, body))
 
 
 def nearest_rules() -> list[FeatureRule]:

@@ -28,7 +28,7 @@ from ssd_jax import training, virdo
 from ssd_jax.data import load
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import train as ssd_train
-from ssd_jax.ssd.reconstruct import template_of
+from ssd_jax.ssd.template import object_templates, stacked_rows
 
 # Tiny data: 10 scenes, 2 of them nominal; 6 repeats make 20 entries per epoch: 5 steps of 4 scenes,
 # 4 epochs, 20 steps.
@@ -139,7 +139,7 @@ def job_reference(dataset, out: Path) -> None:
              for r in ssd_train.process_scene_ranges(pool, len(dataset), JOB_PROCESSES)]
     _, num_steps = ssd_train.schedule(len(pool), config)
     data = ssd_train.scene_arrays(dataset, ssd_train.trivial_contacts(dataset, config), config)
-    template = np.asarray(template_of(config).vertices, np.float32)
+    template = stacked_rows(object_templates(dataset, config), dataset.num_objects)
     step_fn = ssd_train.train_step(config, num_steps)
     state = ssd_train.fresh_state(config, dataset.num_objects, num_steps)
     for step in range(num_steps):

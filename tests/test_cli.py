@@ -8,7 +8,7 @@ import trimesh
 
 from ssd_jax import __main__ as cli
 from ssd_jax import run_folder
-from ssd_jax.ssd.reconstruct import cylinder_template
+from ssd_jax.ssd.template import cylinder_template
 from ssd_jax.data import save
 from ssd_jax.ssd import config as ssd_config
 from tests.helpers import make_dataset

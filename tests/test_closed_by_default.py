@@ -27,7 +27,7 @@ from ssd_jax import run_folder, training
 from ssd_jax.data import partial, save, splits
 from ssd_jax.sim import __main__ as sim_cli
 from ssd_jax.ssd import config as ssd_config
-from ssd_jax.ssd.reconstruct import cylinder_template
+from ssd_jax.ssd.template import cylinder_template
 from tests.helpers import make_dataset
 from tests.helpers_files import digests
 from tests.test_training import CONFIG, OPTIMIZER, batches, fresh_state, least_squares

@@ -3,7 +3,8 @@
     adapted = adapt(model, nominal_scene, deformed_scenes=())   # a TrainedModel that knows the object
 
 The trained SSD's force encoder, hyper-network and OD stay as they are; the
-new object gets a code row (started at the mean of the trained codes) and
+new object gets its template (the config's: an envelope is built from its
+nominal scene, ``ssd_jax.ssd.template``) and a code row (started at the mean of the trained codes) and
 only that row is fitted by Adam on the SSD loss over its scenes (the nominal
 one and any deformed ones, every scene in every step, fresh point draws each
 step). ``AdaptConfig.finetune_steps`` optionally follows with steps on the
@@ -33,7 +34,7 @@ from ssd_jax.data import Dataset, Scene
 from ssd_jax.methods import TrainedModel, check_new_object
 from ssd_jax.ssd import model as ssd_model
 from ssd_jax.ssd.config import SSDConfig
-from ssd_jax.ssd.reconstruct import template_of
+from ssd_jax.ssd.template import object_template, stacked_rows
 from ssd_jax.ssd.train import batch_loss, check_training_set, scene_arrays, scene_records, trivial_contacts
 
 
@@ -121,11 +122,12 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
     patch_size = len(next(iter(trained_patches.values()))) if trained_patches else 0
     patch_rule = dataclasses.replace(model.config, trivial_contact_points=patch_size)
     patches = {**trained_patches, object_id: trivial_contacts(dataset, patch_rule)[object_id]}
+    templates = {**model.extras["templates"], object_id: object_template(nominal_scene, model.config)}
+    params = with_code_row(model.params, object_id, model.extras["trained_objects"])
     batch = {"scenes": scene_arrays(dataset, patches, model.config),
-             "template": jnp.asarray(template_of(model.config).vertices, jnp.float32),
+             "template": jax.device_put(stacked_rows(templates, params["alpha"].shape[0])),
              "index": jnp.arange(len(dataset), dtype=jnp.int32)}
     key = jax.random.PRNGKey(config.seed)
-    params = with_code_row(model.params, object_id, model.extras["trained_objects"])
     if config.code_steps:
         params, _ = _fit(params, batch, key, jnp.int32(object_id), model.config, config.code_steps,
                          config.code_lr, None)
@@ -139,6 +141,6 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
     return dataclasses.replace(
         model, params=params, num_params=ssd_model.count_params(params)["total"],
         train_seconds=time.perf_counter() - started, epochs=0,
-        extras={**model.extras, "trivial_contacts": patches, "scene_memory": memory,
+        extras={**model.extras, "trivial_contacts": patches, "templates": templates, "scene_memory": memory,
                 "trained_objects": frozenset({*model.extras["trained_objects"], object_id})})
 

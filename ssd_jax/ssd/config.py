@@ -20,6 +20,8 @@ import dataclasses
 
 from ssd_jax.layers import ForceEncoderWidths
 
+TEMPLATE_KINDS = ("cylinder", "envelope")
+
 
 @dataclasses.dataclass(frozen=True)
 class SSDConfig:
@@ -43,10 +45,12 @@ class SSDConfig:
     # --- loss (the paper, Sec. III-E and IV-B) ---
     lambda_shape: float = 5e6  # weight of L_vec + L_CD
     lambda_reg: float = 1e2  # weight of L_alpha + L_w
-    # --- template (the paper, Sec. III-D) ---
-    template_vertices: int = 10_000  # approximate vertex count of the cylinder template
+    # --- template (the paper, Sec. III-D; ``ssd_jax.ssd.template``) ---
+    template: str = "cylinder"  # "cylinder" (the paper's, shared) or "envelope" (per object, of its nominal surface)
+    template_vertices: int = 10_000  # approximate vertex count of each template
     template_radius: float = 0.5  # cylinder radius, in the data's normalised frame
     template_height: float = 2.0  # cylinder length along z (the data's long axis)
+    template_offset: float = 0.1  # envelope: its distance from the nominal surface, normalised units
     # --- training (the paper, Sec. IV-B) ---
     epochs: int = 500  # passes over the training scenes
     batch_size: int = 16  # scenes per optimiser step (vmapped)
@@ -82,7 +86,10 @@ class SSDConfig:
         for name, value in widths.items():
             if len(value) == 0 or any(not isinstance(w, int) or w < 1 for w in value):
                 raise ValueError(f"SSDConfig.{name} must be positive integers, got {value!r}")
+        if self.template not in TEMPLATE_KINDS:
+            raise ValueError(f"SSDConfig.template must be one of {', '.join(TEMPLATE_KINDS)}, got {self.template!r}")
         positive = {"template_radius": self.template_radius, "template_height": self.template_height,
+                    "template_offset": self.template_offset,
                     "lr_object_codes": self.lr_object_codes, "lr_networks": self.lr_networks,
                     "object_code_init_std": self.object_code_init_std}
         for name, value in positive.items():

@@ -66,7 +66,7 @@ from ssd_jax.data.partial import checked_observation
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints, TrainedModel
 from ssd_jax.retrieval import SceneRecords
 from ssd_jax.ssd import model as ssd_model
-from ssd_jax.ssd.reconstruct import nominal_contact, subsample_contact, template_of, to_mesh
+from ssd_jax.ssd.reconstruct import nominal_contact, subsample_contact, template_for, to_mesh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,7 +220,7 @@ def estimate(model: TrainedModel, object_id: int, force, observed, strategy: str
         return ReconstructionFailure(object_id, None, f"object {object_id} has no trained code "
                                      f"(trained objects: {trained})")
     params = model.params
-    template = template_of(model.config)
+    template = template_for(model, object_id)
     template_vertices = jnp.asarray(template.vertices, jnp.float32)
     nominal_patch = subsample_contact(nominal_contact(model.extras["trivial_contacts"], object_id),
                                       model.config.max_contact_points)

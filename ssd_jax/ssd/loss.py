@@ -30,22 +30,23 @@ from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig
 
 
-def draws(config: SSDConfig, num_points: jax.Array, num_surface: jax.Array, num_template: int,
+def draws(config: SSDConfig, num_points: jax.Array, num_surface: jax.Array, num_template: jax.Array,
           key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(B, query_points), (B, template_points), (B, surface_points) int32 indices of one step.
 
-    Scene b draws with the b-th of ``split(key, B)``, split again in three (query,
-    template, surface); uniformly with replacement among its real points.
+    ``num_template`` (B,): the vertex count of each scene's template. Scene b draws with the b-th
+    of ``split(key, B)``, split again in three (query, template, surface); uniformly with
+    replacement among its real points and its template's vertices.
     """
     keys = jax.random.split(key, num_points.shape[0])
 
-    def one(scene_key, points_count, surface_count):
+    def one(scene_key, points_count, template_count, surface_count):
         query_key, template_key, surface_key = jax.random.split(scene_key, 3)
         return (draw_with_replacement(query_key, points_count, config.query_points),
-                draw_with_replacement(template_key, num_template, config.template_points),
+                draw_with_replacement(template_key, template_count, config.template_points),
                 draw_with_replacement(surface_key, surface_count, config.surface_points))
 
-    return jax.vmap(one)(keys, num_points, num_surface)
+    return jax.vmap(one)(keys, num_points, num_template, num_surface)
 
 
 def _rows(array: jax.Array, index: jax.Array) -> jax.Array:
@@ -53,7 +54,7 @@ def _rows(array: jax.Array, index: jax.Array) -> jax.Array:
     return jnp.take_along_axis(array, index[:, :, None], axis=1)
 
 
-def loss(params, config: SSDConfig, scenes: dict, template: jax.Array, key: jax.Array):
+def loss(params, config: SSDConfig, scenes: dict, templates: dict, key: jax.Array):
     """The SSD loss of a batch of scenes.
 
     Args:
@@ -62,21 +63,22 @@ def loss(params, config: SSDConfig, scenes: dict, template: jax.Array, key: jax.
       scenes: B scenes' padded arrays: ``object_id`` (B,), ``points``/``closest``
         (B, M, 3), ``num_points`` (B,), ``surface`` (B, S, 3), ``num_surface`` (B,),
         ``contact`` (B, C, 3), ``contact_mask`` (B, C), ``force`` (B, 3).
-      template: (V, 3) template vertices.
+      templates: the templates of every object code (``template.stacked_rows``): ``vertices``
+        (O, V, 3) padded, ``counts`` (O,) real vertices per row.
       key: PRNG key of the step's point draws.
 
     Returns:
       (loss scalar, stats) with stats ``loss/vec``, ``loss/cd``, ``loss/alpha``,
       ``loss/w``, ``loss/shape``, ``loss/reg`` (unweighted terms).
     """
-    template = jnp.asarray(template)
+    object_id = scenes["object_id"]
     query_index, vertex_index, surface_index = draws(
-        config, scenes["num_points"], scenes["num_surface"], template.shape[0], key)
+        config, scenes["num_points"], scenes["num_surface"], templates["counts"][object_id], key)
     query, target = _rows(scenes["points"], query_index), _rows(scenes["closest"], query_index)
-    vertices = template[vertex_index]
+    vertices = _rows(templates["vertices"][object_id], vertex_index)
     surface = _rows(scenes["surface"], surface_index)
     z = model.force_code(params, scenes["contact"], scenes["contact_mask"], scenes["force"])
-    theta = model.modulation(params, scenes["object_id"], z)  # (B, 2 * depth, width)
+    theta = model.modulation(params, object_id, z)  # (B, 2 * depth, width)
     displacement = model.apply_od_feature_major(params, theta, jnp.concatenate([query, vertices], axis=1))
     moved_query = query + displacement[:, : config.query_points]
     moved_vertices = vertices + displacement[:, config.query_points :]

@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import trimesh
 
 from ssd_jax import retrieval, training
 from ssd_jax.data import DataError, Dataset
@@ -60,7 +61,9 @@ from ssd_jax.scoring import EVAL_SURFACE_POINTS
 from ssd_jax.ssd import loss as ssd_loss
 from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig, from_dict
-from ssd_jax.ssd.reconstruct import contact_points, template_of
+from ssd_jax.ssd.reconstruct import contact_points
+from ssd_jax.ssd.template import (TEMPLATES_FILE, cylinder_template, load_templates, object_templates,
+                                  save_templates, stacked_rows)
 
 TRIVIAL_CONTACTS_FILE = "trivial_contacts.npz"
 DEFAULT_TRIVIAL_PATCH = 16  # nominal patch size when the training set has no deformed scene
@@ -75,6 +78,7 @@ class Run:
     num_objects: int
     object_ids: tuple[int, ...]  # objects of the training set: the codes that were trained
     trivial_contacts: dict[int, np.ndarray]  # object id -> (K, 3) nominal contact patch
+    templates: dict[int, trimesh.Trimesh]  # object id -> its template (``ssd_jax.ssd.template``)
     scene_memory: SceneRecords | None  # the training scenes (None: a run written before them)
     train_seconds: float
     steps: int
@@ -209,7 +213,8 @@ def gather_scenes(scenes: dict, index: jax.Array) -> dict:
 
 def batch_loss(config: SSDConfig, params, batch: dict, key: jax.Array):
     """(loss, stats) of one step's batch: ``batch`` = {"scenes": scene_arrays(...),
-    "template": (V, 3) template vertices, "index": (batch_size,) int32 scene indices}, or their
+    "template": the object codes' templates (``template.stacked_rows``), "index": (batch_size,) int32
+    scene indices}, or their
     data-parallel forms (``gather_scenes``)."""
     scenes = gather_scenes(batch["scenes"], batch["index"])
     return ssd_loss.loss(params, config, scenes, batch["template"], key)
@@ -333,6 +338,7 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     training.check_run_dir(run_dir, record, resume=not fresh)
     num_objects = dataset.num_objects
     patches = trivial_contacts(dataset, config)
+    templates = object_templates(dataset, config)
     pool = epoch_pool(dataset, config)
     steps_per_epoch, num_steps = schedule(len(pool), config)
     state = fresh_state(config, num_objects, num_steps)
@@ -341,10 +347,12 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
         print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
     step_fn = train_step(config, num_steps, mesh)
     state = training.put_replicated(state, mesh)
-    batches = step_batches(dataset, patches, config, pool, mesh, progress)
+    batches = step_batches(dataset, patches, stacked_rows(templates, num_objects), config, pool, mesh, progress)
     memory = scene_records(dataset, patches, config)
     if training.is_primary_process():
         save_trivial_contacts(patches, run_dir)
+        if config.template != "cylinder":
+            save_templates(templates, run_dir / TEMPLATES_FILE)
         retrieval.save_records(memory, run_dir / retrieval.RECORDS_FILE)
     result = training.run_training(
         state, step_fn, batches, num_steps, run_dir, record,
@@ -353,25 +361,27 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     )
     return Run(
         params=training.to_local(result.state.params), config=config, num_objects=num_objects,
-        object_ids=dataset.object_ids, trivial_contacts=patches, scene_memory=memory,
+        object_ids=dataset.object_ids, trivial_contacts=patches, templates=templates, scene_memory=memory,
         train_seconds=result.train_seconds, steps=result.steps,
         epochs=result.epochs, run_dir=run_dir,
     )
 
 
-def step_batches(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig, pool: np.ndarray,
-                 mesh: jax.sharding.Mesh | None, progress: bool = False) -> Callable[[int], dict]:
+def step_batches(dataset: Dataset, patches: dict[int, np.ndarray], template_rows: dict[str, np.ndarray],
+                 config: SSDConfig, pool: np.ndarray, mesh: jax.sharding.Mesh | None,
+                 progress: bool = False) -> Callable[[int], dict]:
     """The step -> batch function training runs (``batch_loss``'s batch): one device holds every
     scene and each step's indices; on a mesh, each device holds its process's range of scenes, the
     template is replicated and each step's indices are split over the devices (``progress``: say
-    which range a process holds, where there are several)."""
-    template_vertices = jnp.asarray(template_of(config).vertices, jnp.float32)
+    which range a process holds, where there are several). ``template_rows``: the object codes'
+    templates (``template.stacked_rows``)."""
     if mesh is None:
         data = scene_arrays(dataset, patches, config)
+        template = jax.device_put(template_rows)
 
         def batches(step: int) -> dict:
             index = batch_indices(step, pool, config)
-            return {"scenes": data, "template": template_vertices, "index": index}
+            return {"scenes": data, "template": template, "index": index}
 
         return batches
     processes, me = jax.process_count(), jax.process_index()
@@ -384,7 +394,7 @@ def step_batches(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDCo
         print(f"process {me} of {processes}: scenes {ranges[me].start} to {ranges[me].stop - 1} "
               f"({len(ranges[me])} of {len(dataset)}) on {len(jax.local_devices())} device(s)", flush=True)
     data = training.put_device_rows(lambda device: mine, mesh)
-    template = training.put_replicated(template_vertices, mesh)
+    template = training.put_replicated(template_rows, mesh)
     owners = [device.process_index for device in mesh.devices.flat]
     starts = [r.start for r in ranges]
 
@@ -411,6 +421,23 @@ def load_trivial_contacts(run_dir: str | Path) -> dict[int, np.ndarray]:
     stored = read_arrays(patches_path, {}, pattern=(OBJECT_ID_NAME, ArraySpec(REAL, (None, 3))),
                          kind="file of contact patches")
     return {int(k): v for k, v in stored.items()}
+
+
+def load_run_templates(run_dir: Path, config: SSDConfig, object_ids: Sequence[int]) -> dict[int, trimesh.Trimesh]:
+    """The run's template of every trained object: the config's cylinder, or the envelopes kept in
+    ``TEMPLATES_FILE`` (an error naming the file where they are missing or do not cover every
+    trained object)."""
+    if config.template == "cylinder":
+        shared = cylinder_template(config.template_vertices, config.template_radius, config.template_height)
+        return {object_id: shared for object_id in object_ids}
+    path = run_dir / TEMPLATES_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (the run's {config.template} templates)")
+    templates = load_templates(path)
+    missing = sorted(set(object_ids) - set(templates))
+    if missing:
+        raise DataError(f"{path}: no template for trained object(s) {', '.join(map(str, missing))}")
+    return templates
 
 
 def scene_records(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> SceneRecords:
@@ -463,9 +490,11 @@ def load_run(run_dir: str | Path) -> Run:
     state, train_seconds = restored
     patches = load_trivial_contacts(run_dir)
     epochs = int(state.step) / steps_per_epoch
+    templates = load_run_templates(run_dir, config, object_ids)
     return Run(
         params=state.params, config=config, num_objects=num_objects,
-        object_ids=object_ids, trivial_contacts=patches, scene_memory=load_scene_records(run_dir),
+        object_ids=object_ids, trivial_contacts=patches, templates=templates,
+        scene_memory=load_scene_records(run_dir),
         train_seconds=train_seconds, steps=int(state.step), epochs=epochs, run_dir=run_dir,
     )
 
@@ -481,5 +510,5 @@ def trained_model(run: Run) -> TrainedModel:
         epochs=int(round(run.epochs)),
         out_dir=str(run.run_dir),
         extras={"trivial_contacts": run.trivial_contacts, "trained_objects": frozenset(run.object_ids),
-                "scene_memory": run.scene_memory},
+                "templates": run.templates, "scene_memory": run.scene_memory},
     )

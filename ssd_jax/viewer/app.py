@@ -207,10 +207,7 @@ class Viewer:
         look_at = np.array([0.0, -below / 2, 0.0])
         self.server.initial_camera.look_at = look_at
         self.server.initial_camera.position = look_at + np.array([1.7, 0.6, 0.9]) * (1 + 0.6 * below)
-        template = self.renderer.template
-        self.mesh = scene.add_mesh_simple("/ssd", template.vertices, template.faces, color=SSD_COLOUR,
-                                          side="double")
-        self.mesh.on_click(self._on_mesh_click)
+        self._show_template(self.state.object_id)
         scene.add_label("/ssd_label", "SSD", position=LABEL_OFFSET)
         self.patch = scene.add_point_cloud("/contact_patch", self.state.contact, PATCH_COLOUR,
                                            point_size=0.02, precision="float32")
@@ -341,7 +338,7 @@ class Viewer:
             except Refused as refusal:
                 self.status_text.content = f"Refused: {refusal}"
                 return None
-            mesh = to_mesh(self.vertices, self.renderer.template)
+            mesh = to_mesh(self.vertices, self.renderer.template(self.state.object_id))
             hit = first_hit(mesh, ray_origin, ray_direction)
             if hit is None:
                 self.status_text.content = "The click missed the mesh."
@@ -367,7 +364,7 @@ class Viewer:
         """Writes SSD's shown mesh as ``save_dir / name``; the path, or None when refused or failed (the
         panel says why)."""
         with self._lock:
-            mesh = to_mesh(self.vertices, self.renderer.template)
+            mesh = to_mesh(self.vertices, self.renderer.template(self.state.object_id))
             shown = f"{self.save_dir.name}/{name}"
             try:
                 written = save_in_folder(lambda path: export_mesh(mesh, path), self.save_dir, name, overwrite)
@@ -419,6 +416,13 @@ class Viewer:
         end = state.contact.mean(axis=0)
         return np.stack([end - ARROW_LENGTH * state.force / largest, end])[None].astype(np.float32)
 
+    def _show_template(self, object_id: int) -> None:
+        """(Re)places SSD's mesh node with the object's template faces (objects may differ in them)."""
+        self.shown_template = self.renderer.template(object_id)
+        self.mesh = self.server.scene.add_mesh_simple("/ssd", self.shown_template.vertices, self.shown_template.faces,
+                                                      color=SSD_COLOUR, side="double")
+        self.mesh.on_click(self._on_mesh_click)
+
     def _refresh(self, contact_changed: bool = False) -> None:
         """Renders SSD's shape of the state, pushes it, and hands the slow work to the background."""
         state = self.state
@@ -427,6 +431,8 @@ class Viewer:
         if not np.all(np.isfinite(vertices)):
             self.status_text.content = f"SSD gave non-finite vertices for force {format_force(state.force)}."
             return
+        if self.renderer.template(state.object_id) is not self.shown_template:
+            self._show_template(state.object_id)
         self.mesh.vertices = vertices
         self.vertices = vertices
         if contact_changed:
@@ -481,7 +487,7 @@ class Viewer:
             self.chamfer["ssd"] = None
             self.metrics_text.content = "Chamfer x 1e3: no reference scene"
             return
-        cd = scoring.chamfer_x1e3(to_mesh(vertices, self.renderer.template), state.reference)
+        cd = scoring.chamfer_x1e3(to_mesh(vertices, self.renderer.template(state.object_id)), state.reference)
         self.chamfer["ssd"] = cd
         self.metrics_text.content = (f"Chamfer x 1e3 of SSD: **{cd:.4f}** against {reference_note(state)} "
                                      f"({scoring.EVAL_SURFACE_POINTS} points)")

@@ -28,7 +28,8 @@ import trimesh
 from ssd_jax import methods
 from ssd_jax.data import DataError, Dataset, Scene, load, splits
 from ssd_jax.data.packing import pad_contacts
-from ssd_jax.ssd.reconstruct import nominal_contact, render_vertices, subsample_contact, template_of
+from ssd_jax.ssd.reconstruct import nominal_contact, render_vertices, subsample_contact
+from ssd_jax.ssd.template import pad_vertices
 from ssd_jax.io import read_json
 
 CLI_FILE = "cli.json"  # what ``python -m ssd_jax train`` records in a run: method, data, split, options
@@ -123,19 +124,22 @@ def first_hit(mesh: trimesh.Trimesh, origin: Sequence[float], direction: Sequenc
 
 
 class SSDRenderer:
-    """SSD's shapes of one run, one at a time: the template and parameters stay on the device.
+    """SSD's shapes of one run, one at a time: the templates and parameters stay on the device.
 
     ``vertices`` computes what ``ssd.render`` does (the same contact
     subsampling and jitted ``render_vertices``) without building a mesh. Every
     contact set is padded to one size (the masked pools ignore the padding),
     so a single compiled call, made once at construction, serves every
-    change: a click never waits for a compile.
+    change: a click never waits for a compile. Every object's template is
+    padded to the longest for the same reason.
     """
 
     def __init__(self, model: methods.TrainedModel):
-        self.template = template_of(model.config)
+        self.templates = {o: model.extras["templates"][o] for o in model.extras["trained_objects"]}
         self._params = model.params
-        self._template_vertices = jnp.asarray(self.template.vertices, jnp.float32)
+        width = max(len(template.vertices) for template in self.templates.values())
+        self._template_rows = {o: jnp.asarray(pad_vertices(np.asarray(t.vertices, np.float32), width))
+                               for o, t in self.templates.items()}
         self._max_contact_points = model.config.max_contact_points
         self._pad_size = 1 << int(np.ceil(np.log2(self._max_contact_points)))
         self._padded: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (contact, padded, mask)
@@ -150,13 +154,17 @@ class SSDRenderer:
             self._padded = (contact, padded, mask)
         return self._padded[1], self._padded[2]
 
+    def template(self, object_id: int) -> trimesh.Trimesh:
+        """The object's template: its shapes have its faces."""
+        return self.templates[object_id]
+
     def vertices(self, object_id: int, contact: np.ndarray, force: np.ndarray) -> np.ndarray:
-        """(V, 3) float32 vertices of the object under ``contact`` (C, 3) and ``force`` (3,)."""
+        """(V, 3) float32 vertices of the object's template under ``contact`` (C, 3) and ``force`` (3,)."""
         padded, mask = self._pad(contact)
         forces = np.asarray(force, np.float32).reshape(1, 3)
-        shapes = render_vertices(self._params, self._template_vertices, np.array([object_id], np.int32),
+        shapes = render_vertices(self._params, self._template_rows[object_id], np.array([object_id], np.int32),
                                  padded, mask, forces)
-        return np.asarray(shapes)[0]
+        return np.asarray(shapes)[0][: len(self.templates[object_id].vertices)]
 
 
 def read_cli_record(run_dir: Path) -> dict | None:

@@ -23,6 +23,7 @@ import trimesh
 from ssd_jax import methods
 from ssd_jax.methods import TrainedModel
 from ssd_jax.retrieval import SceneRecords
+from ssd_jax.ssd.template import cylinder_template
 from ssd_jax.ssd import config as ssd_configs
 from ssd_jax.ssd import model as ssd_model
 from tests.helpers import plane_points
@@ -63,7 +64,9 @@ def plane_ssd(height_from: str = "contact code") -> TrainedModel:
     params["od"]["output"]["kernel"][0, 2], params["od"]["output"]["kernel"][1, 2] = -1.0, 1.0
     patch = np.random.default_rng(0).uniform(-0.1, 0.1, (12, 3)).astype(np.float32)
     return TrainedModel("ssd", jax.tree_util.tree_map(jnp.asarray, params), config, 0, 0.0, 0, "",
-                        extras={"trivial_contacts": {0: patch}, "trained_objects": frozenset({0})})
+                        extras={"trivial_contacts": {0: patch}, "trained_objects": frozenset({0}),
+                                "templates": {0: cylinder_template(config.template_vertices, config.template_radius,
+                                                                   config.template_height)}})
 
 
 def plane_heights(model: TrainedModel, patches: np.ndarray) -> np.ndarray:

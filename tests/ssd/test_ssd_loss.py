@@ -3,11 +3,12 @@
 OD's last layer is set to a zero kernel and a bias d, so OD(x) = d for every
 x; Psi's last layer to a zero kernel and a bias b, so theta = b for every
 shape. Each scene has one real query point (two padded rows that must be
-ignored), one surface point and the template one vertex, so every point draw
-picks the same point and each term has a closed form:
+ignored), one surface point, and its object's template one vertex v_o (a
+padded row after it that must be ignored too), so every point draw picks the
+same point and each term has a closed form:
 
     L_vec   = mean_scenes ||x + d - p*||^2
-    L_CD    = mean_scenes ||v + d - s||^2    (both one-way terms are equal)
+    L_CD    = mean_scenes ||v_o + d - s||^2    (both one-way terms are equal)
     L_alpha = mean(alpha^2)
     L_w     = (sum of OD's kernels^2 + sum(b^2)) / (number of kernel entries + len(b))
 """
@@ -35,7 +36,9 @@ def test_every_term_matches_its_closed_form():
     x = np.array([[0.3, 0.1, -0.2], [-0.5, 0.4, 0.6]], np.float32)  # the one query point per scene
     p_star = np.array([[0.35, 0.0, -0.1], [-0.4, 0.2, 0.7]], np.float32)
     s = np.array([[0.0, 0.2, 0.9], [0.1, -0.3, -0.8]], np.float32)  # the one surface point
-    v = np.array([[0.5, 0.0, 0.2]], np.float32)  # the template: one vertex
+    v = np.array([[0.5, 0.0, 0.2], [-0.3, 0.6, 0.1]], np.float32)  # object o's template: the one vertex v[o]
+    templates = {"vertices": np.concatenate([v[:, None], np.full((2, 1, 3), 9.0, np.float32)], 1),
+                 "counts": np.array([1, 1], np.int32)}
     garbage = np.full((2, 2, 3), 9.0, np.float32)  # padded rows, never drawn
     scenes = {
         "object_id": np.array([0, 1], np.int32),
@@ -48,7 +51,7 @@ def test_every_term_matches_its_closed_form():
         "contact_mask": np.array([[True, True, False, False]] * 2),
         "force": np.array([[1.0, 2.0, 0.0], [0.0, -1.0, 3.0]], np.float32),
     }
-    total, stats = ssd_loss.loss(params, config, scenes, jnp.asarray(v), jax.random.PRNGKey(0))
+    total, stats = ssd_loss.loss(params, config, scenes, templates, jax.random.PRNGKey(0))
 
     l_vec = np.mean(np.sum((x + d - p_star) ** 2, axis=1))
     l_cd = np.mean(np.sum((v + d - s) ** 2, axis=1))

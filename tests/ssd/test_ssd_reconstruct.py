@@ -7,7 +7,8 @@ import trimesh
 
 from ssd_jax.data.packing import pad_contacts
 from ssd_jax.io import export_mesh
-from ssd_jax.ssd.reconstruct import cylinder_template, render_vertices, to_mesh
+from ssd_jax.ssd.reconstruct import render_vertices, to_mesh
+from ssd_jax.ssd.template import cylinder_template
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import model
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ssd_jax import ssd, training
-from ssd_jax.ssd.reconstruct import cylinder_template
+from ssd_jax.ssd.template import cylinder_template, object_templates, stacked_rows
 from ssd_jax.data import DataError, Dataset
 from ssd_jax.methods import ReconstructionFailure
 from ssd_jax.ssd import config as ssd_config
@@ -22,7 +22,7 @@ def test_one_training_step_lowers_the_loss(small_dataset):
     config = dataclasses.replace(SMOKE, lr_networks=1e-3, lr_object_codes=1e-3)
     patches = ssd_train.trivial_contacts(small_dataset, config)
     data = ssd_train.scene_arrays(small_dataset, patches, config)
-    template = cylinder_template(config.template_vertices).vertices
+    template = stacked_rows(object_templates(small_dataset, config), small_dataset.num_objects)
     batch = {"scenes": data, "template": template, "index": np.arange(config.batch_size, dtype=np.int32)}
     loss_fn = jax.jit(functools.partial(ssd_train.batch_loss, config))
     state = ssd_train.fresh_state(config, small_dataset.num_objects, num_steps=10)
