@@ -70,6 +70,7 @@ from tqdm import tqdm
 
 from ssd_jax import methods, provenance, run_folder, scoring, sim, training
 from ssd_jax.console import bounded_int
+from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.data import Dataset, Scene, load
 from ssd_jax.io import export_mesh, read_json, write_json, write_text
 from ssd_jax.methods import TrainedModel
@@ -195,7 +196,7 @@ class NamedSplit:
 
     name: str
     options: dict
-    data_fingerprint: str  # ssd_jax.run_folder.data_fingerprint of the whole dataset
+    data_fingerprint: str  # ssd_jax.data_fingerprint of the whole dataset
     train: Dataset
     test: Dataset
 
@@ -205,7 +206,7 @@ def make_split(name: str, dataset: Dataset, **options) -> NamedSplit:
     from ssd_jax.data import splits
 
     split = splits.make(name, dataset, **options)
-    return NamedSplit(name, options, run_folder.data_fingerprint(dataset), split.train, split.test)
+    return NamedSplit(name, options, data_fingerprint(dataset), split.train, split.test)
 
 
 def scene_name(object_id: int, deform_id: int | None) -> str:

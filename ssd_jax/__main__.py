@@ -73,6 +73,7 @@ import numpy as np
 from ssd_jax import distributed, host_memory, methods, run_folder, scoring, viewer
 from ssd_jax.console import USER_ERRORS, bounded_int, one_line, one_line_output
 from ssd_jax.io import export_mesh, read_json, write_json, written_by_export_mesh
+from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.data.ply import read_ply_vertices
 
 CLI_FILE = run_folder.RECORD_FILE
@@ -292,7 +293,7 @@ def command_train(args: argparse.Namespace) -> None:
                                                               fresh=args.fresh, devices=args.devices))
     if not training.is_primary_process():
         return
-    record = run_folder.RunRecord(args.method, data_path, run_folder.data_fingerprint(dataset), args.split, options)
+    record = run_folder.RunRecord(args.method, data_path, data_fingerprint(dataset), args.split, options)
     run_folder.write_record(out, record, split.train)
     print(f"trained {args.method}: {model.epochs} epochs on {len(split.train)} scenes in "
           f"{model.train_seconds:.1f} s ({model.num_params:,} parameters); run: {out}")
@@ -458,7 +459,7 @@ def command_evaluate(args: argparse.Namespace) -> None:
     recorded = run_folder.read_record(run_dir)
     method = methods.get(recorded["method"])
     dataset, data_path = _dataset(recorded["data"])
-    fingerprint = run_folder.data_fingerprint(dataset)
+    fingerprint = data_fingerprint(dataset)
     _check_fingerprint(recorded, fingerprint, data_path, run_dir)
     split = splits.make(recorded["split"], dataset, **recorded["options"])
     scenes = list(split.test.scenes)

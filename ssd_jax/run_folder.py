@@ -7,7 +7,7 @@
 
 ``python -m ssd_jax train`` and the experiments' harness train the same way:
 they claim the folder, fit, and write the same record, ``cli.json`` (method,
-resolved data path, ``data_fingerprint`` of the data's content, split name and
+resolved data path, ``ssd_jax.data.fingerprint.data_fingerprint`` of the data's content, split name and
 options, ``methods.training_range`` of the training set). ``render``,
 ``evaluate``, ``estimate`` and ``view`` read it, whoever trained the run.
 
@@ -22,11 +22,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 from pathlib import Path
 from typing import Iterator
 
-import numpy as np
 
 from ssd_jax import methods
 from ssd_jax.io import read_json, write_json
@@ -52,21 +50,6 @@ class RunRecord:
     data_fingerprint: str  # ``data_fingerprint`` of its content
     split: str
     options: dict
-
-
-def data_fingerprint(dataset) -> str:
-    """16 hex digits of the SHA-256 of every scene's fields (ids, arrays with their shapes, scale), in
-    order: the data's content, whatever file format or zip timestamps hold it."""
-    digest = hashlib.sha256()
-    for scene in dataset:
-        for field in dataclasses.fields(scene):
-            value = getattr(scene, field.name)
-            if isinstance(value, np.ndarray):
-                digest.update(f"{field.name}{value.shape}{value.dtype}".encode())
-                digest.update(np.ascontiguousarray(value).tobytes())
-            else:
-                digest.update(f"{field.name}={value!r}".encode())
-    return digest.hexdigest()[:16]
 
 
 def is_marked(run_dir: Path) -> bool:

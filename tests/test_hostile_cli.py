@@ -20,7 +20,8 @@ import trimesh
 
 from experiments import object_gen
 from ssd_jax import __main__ as cli
-from ssd_jax import methods, run_folder, scoring
+from ssd_jax import methods, scoring
+from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.data import DataError, Dataset, load, partial, save
 from tests.helpers import make_dataset
 
@@ -183,7 +184,7 @@ def test_good_results_overwritten_evaluate_refuses_a_replaced_data_file(trained,
     shutil.copy(trained.data, data)
     record = json.loads((run_copy / cli.CLI_FILE).read_text())
     (run_copy / cli.CLI_FILE).write_text(json.dumps({**record, "data": str(data)}))
-    assert run_folder.data_fingerprint(load(data)) == record["data_fingerprint"]  # a copy is the same data
+    assert data_fingerprint(load(data)) == record["data_fingerprint"]  # a copy is the same data
     scenes = list(trained.dataset)
     scenes[1] = dataclasses.replace(scenes[1], force=scenes[1].force * 2)
     save(Dataset(tuple(scenes)), data)

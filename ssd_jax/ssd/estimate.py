@@ -57,11 +57,10 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import trimesh
 from scipy.spatial import cKDTree
 
-from ssd_jax import chamfer, layers, retrieval
+from ssd_jax import chamfer, layers, retrieval, training
 from ssd_jax.data.partial import checked_observation
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints, TrainedModel
 from ssd_jax.retrieval import SceneRecords
@@ -143,15 +142,10 @@ def candidate_losses(params: dict, object_id: jax.Array, force: jax.Array, obser
 def refine_codes(params: dict, object_id: jax.Array, force: jax.Array, observed: jax.Array,
                  codes: jax.Array, iterations: int, learning_rate: float) -> tuple[jax.Array, jax.Array]:
     """Adam on R contact codes (R, c) at once, networks frozen: (final codes, their losses (R,))."""
-    optimizer = optax.adam(learning_rate)
-    total = lambda c: jnp.sum(fixed_point_losses(params, object_id, force, observed, c))  # noqa: E731
+    def total(current, _key):
+        return jnp.sum(fixed_point_losses(params, object_id, force, observed, current))
 
-    def step(carry, _):
-        current, state = carry
-        updates, state = optimizer.update(jax.grad(total)(current), state)
-        return (optax.apply_updates(current, updates), state), None
-
-    (codes, _), _ = jax.lax.scan(step, (codes, optimizer.init(codes)), None, length=iterations)
+    codes, _ = training.adam_scan(total, codes, jax.random.PRNGKey(0), iterations, learning_rate)
     return codes, fixed_point_losses(params, object_id, force, observed, codes)
 
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import io
 import math
 from pathlib import Path
@@ -52,6 +51,7 @@ import trimesh
 
 from ssd_jax import retrieval, training
 from ssd_jax.data import DataError, Dataset
+from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.data.checked_npz import OBJECT_ID_NAME, REAL, ArraySpec, read_arrays
 from ssd_jax.data.packing import pad_contacts, pad_rows
 from ssd_jax.io import write_atomically
@@ -152,16 +152,6 @@ def scene_rows(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConf
 def scene_arrays(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> dict:
     """Every scene's training arrays, padded to common sizes, as device arrays with a leading scene axis."""
     return jax.device_put(scene_rows(dataset, patches, config))
-
-
-def dataset_fingerprint(dataset: Dataset) -> str:
-    """A short hash of the scenes' keys, points and forces: a run is resumed only on the same data."""
-    digest = hashlib.sha256()
-    for scene in dataset:
-        digest.update(repr(scene.key).encode())
-        for array in (scene.points, scene.closest, scene.surface, scene.contact, scene.force):
-            digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()[:16]
 
 
 def learning_rate(peak: float, config: SSDConfig, num_steps: int):
@@ -296,7 +286,7 @@ def run_record(config: SSDConfig, dataset: Dataset, processes: int = 1) -> dict:
         "object_ids": list(dataset.object_ids),
         "num_scenes": len(dataset),
         "epoch_scenes": int(len(epoch_pool(dataset, config))),
-        "data": dataset_fingerprint(dataset),
+        "data": data_fingerprint(dataset),
     }
     return record if processes == 1 else {**record, "processes": processes}
 

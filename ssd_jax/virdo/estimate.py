@@ -19,10 +19,9 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import trimesh
 
-from ssd_jax import layers
+from ssd_jax import layers, training
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.data.partial import checked_observation
 from ssd_jax.virdo import model as networks
@@ -58,15 +57,9 @@ def mean_abs_sdf(params: dict, object_id: jax.Array, force: jax.Array, observed:
 def fit_contact_code(params: dict, object_id: jax.Array, force: jax.Array, observed: jax.Array,
                      init_code: jax.Array, iterations: int, learning_rate: float) -> tuple[jax.Array, jax.Array]:
     """Adam on the contact code (c,), networks frozen: (final code, its loss)."""
-    optimizer = optax.adam(learning_rate)
     loss = functools.partial(mean_abs_sdf, params, object_id, force, observed)
-
-    def step(carry, _):
-        code, state = carry
-        updates, state = optimizer.update(jax.grad(loss)(code), state)
-        return (optax.apply_updates(code, updates), state), None
-
-    (code, _), _ = jax.lax.scan(step, (init_code, optimizer.init(init_code)), None, length=iterations)
+    code, _ = training.adam_scan(lambda current, _key: loss(current), init_code, jax.random.PRNGKey(0), iterations,
+                                 learning_rate)
     return code, loss(code)
 
 

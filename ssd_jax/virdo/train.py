@@ -59,6 +59,7 @@ import optax
 from ssd_jax import training
 from ssd_jax.chamfer import one_way
 from ssd_jax.data import DataError, Dataset, Scene
+from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.virdo import model
 from ssd_jax.virdo.config import RenderConfig, VirdoConfig, from_dict, to_dict
@@ -91,16 +92,6 @@ def check_training_set(train: Dataset) -> None:
             )
 
 
-def scenes_fingerprint(scenes: Sequence[Scene]) -> str:
-    """A short hash of the scenes' keys and every array the training reads."""
-    digest = hashlib.sha256()
-    for scene in scenes:
-        digest.update(repr(scene.key).encode())
-        for array in (scene.points, scene.sdf, scene.normals, scene.contact, scene.force):
-            digest.update(np.ascontiguousarray(array, np.float32).tobytes())
-    return digest.hexdigest()[:16]
-
-
 def _with_identity(record: dict) -> dict:
     """``record`` plus ``identity``: a hash of its JSON form."""
     text = json.dumps(record, sort_keys=True)
@@ -109,7 +100,7 @@ def _with_identity(record: dict) -> dict:
 
 def pretrain_record(config: VirdoConfig, scenes: str, num_objects: int) -> dict:
     """Stage 1's identity record: its config's fields, the seed, the object count and the
-    ``scenes_fingerprint`` of the nominal scenes."""
+    ``data_fingerprint`` of the nominal scenes."""
     return _with_identity({
         **dataclasses.asdict(config.pretrain), "stage": PRETRAIN_DIR, "seed": config.seed,
         "num_objects": num_objects, "scenes": scenes,
@@ -118,7 +109,7 @@ def pretrain_record(config: VirdoConfig, scenes: str, num_objects: int) -> dict:
 
 def main_record(config: VirdoConfig, pretrain_identity: str, scenes: str) -> dict:
     """Stage 2's identity record: its config's fields, the pretraining identity, the seed and
-    the ``scenes_fingerprint`` of the deformed scenes (the nominal ones are in the pretraining
+    the ``data_fingerprint`` of the deformed scenes (the nominal ones are in the pretraining
     identity)."""
     return _with_identity({
         **dataclasses.asdict(config.main), "stage": MAIN_DIR,
@@ -224,7 +215,7 @@ def _pretrain(config: VirdoConfig, params, nominal_scenes, num_objects: int, run
     step_fn, optimizer = pretrain_step(config, mesh)
     state = training.create_state({k: params[k] for k in PRETRAIN_PARTS}, optimizer, config.seed)
     state = training.put_replicated(state, mesh)
-    record = pretrain_record(config, scenes_fingerprint(nominal_scenes), num_objects)
+    record = pretrain_record(config, data_fingerprint(nominal_scenes), num_objects)
     stop_path = run_dir / EARLY_STOP_FILE
     if fresh and training.is_primary_process():
         stop_path.unlink(missing_ok=True)
@@ -273,7 +264,7 @@ def _main_train(config: VirdoConfig, params, pretrain_identity: str, nominal_sce
     step_fn, optimizer = main_step(config, mesh)
     state = training.create_state({k: params[k] for k in MAIN_PARTS}, optimizer, config.seed + 1)
     state = training.put_replicated(state, mesh)
-    record = main_record(config, pretrain_identity, scenes_fingerprint(deformed_scenes))
+    record = main_record(config, pretrain_identity, data_fingerprint(deformed_scenes))
     result = training.run_training(
         state, step_fn,
         lambda step: {"data": packed, "nominal": nominal, "frozen": frozen,
