@@ -6,6 +6,9 @@ reconstruction, uniformly among its points) with their normals, and gives
 
     cd        Chamfer x 1e3 against ``scene.surface`` (``ssd_jax.chamfer``: the
               mean of the two one-way mean squared distances), the paper's metric
+    cd_l1     ConvONet's Chamfer-L1 x 1e3 from the same nearest distances: the mean
+              of the two one-way mean unsquared distances
+    scale     the scene's metres per normalised unit (``Scene.scale``), for ``mm``
     fscore    {tau: F} for tau in FSCORE_TAUS (normalised units): precision = the
               share of samples within tau of the surface cloud, recall = the share
               of surface points within tau of the samples, F = 2PR / (P + R)
@@ -24,6 +27,22 @@ numbers only and is strict JSON.
 
     nominal_shape_x1e3(dataset)  per deformed scene, the CD of answering with the
                                  object's nominal shape: how hard the data is
+
+Chamfer conventions (``CONVENTIONS``), all from one scene's nearest distances
+d_ab (each sample to the surface cloud, normalised units) and d_ba (back):
+
+    paper      1e3 (mean d_ab^2 + mean d_ba^2) / 2 = cd: the SSD paper's (Eq. CDdef)
+    pytorch3d  1e3 (mean d_ab^2 + mean d_ba^2) = 2 cd: PyTorch3D's chamfer_distance,
+               which VIRDO's code evaluates with
+    l1         1e3 (mean d_ab + mean d_ba) / 2 = cd_l1: ConvONet's Chamfer-L1
+    mm         (mean D_ab^2 + mean D_ba^2) / 2 in mm^2, D = 1e3 scale d the distance in
+               millimetres of the object's true size: cd x 1e3 x scale^2
+
+``scene_chamfer`` gives one per-scene entry in a convention;
+``summary_in_convention`` a summary (a method's or a group's). Entries scored
+before ``cd_l1`` and ``scale`` were recorded have no ``l1`` or ``mm`` value: the
+summary says so (``unavailable``) rather than guessing one; ``pytorch3d`` is
+always exact (twice the paper's).
 """
 
 from __future__ import annotations
@@ -43,6 +62,18 @@ EVAL_SEED = 0  # seed of that draw
 FSCORE_TAUS = (0.01, 0.02)  # F-score thresholds, normalised units
 UNITS = "chamfer x 1e3"
 STD_NOTE = "population (ddof=0) over successful test scenes"
+CONVENTIONS = {  # name -> what its numbers are (the module docstring has the formulas)
+    "paper": "Chamfer x 1e3, the SSD paper's: the half-sum of the two mean squared nearest distances, "
+             "normalised units",
+    "pytorch3d": "Chamfer x 1e3, PyTorch3D's (VIRDO's code): the sum of the two mean squared nearest "
+                 "distances, normalised units; twice the paper's",
+    "l1": "Chamfer-L1 x 1e3, ConvONet's: the half-sum of the two mean unsquared nearest distances, "
+          "normalised units",
+    "mm": "Chamfer in mm^2: the paper's half-sum of the two mean squared nearest distances, measured in "
+          "millimetres of the object's true size (cd x 1e3 x scale^2)",
+}
+DEFAULT_CONVENTION = "paper"
+CONVENTION_FIELDS = {"paper": "cd", "pytorch3d": "cd", "l1": "cd_l1", "mm": "scale"}  # what each one reads
 SCENE_GROUPS = {
     "nominal": lambda entry: entry["deform_id"] is None,
     "deformed": lambda entry: entry["deform_id"] is not None,
@@ -84,6 +115,12 @@ def fscore(forward: np.ndarray, backward: np.ndarray, tau: float) -> float:
     return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
 
 
+def chamfer_l1_from_distances(forward: np.ndarray, backward: np.ndarray) -> float:
+    """ConvONet's Chamfer-L1 (unscaled) from the unsquared nearest distances (n,) and (m,): the
+    half-sum of their means."""
+    return 0.5 * (float(np.mean(forward)) + float(np.mean(backward)))
+
+
 def normal_consistency(points: np.ndarray, normals: np.ndarray,
                        gt_points: np.ndarray, gt_normals: np.ndarray) -> float:
     """Mean |n . n_gt| over nearest pairs, both ways (each way's mean, then their mean)."""
@@ -109,10 +146,13 @@ def score(reconstruction, scene: Scene, num_points: int = EVAL_SURFACE_POINTS,
     on = scene.on_surface
     metrics = {
         "cd": 1e3 * chamfer_from_distances(forward, backward),
+        "cd_l1": 1e3 * chamfer_l1_from_distances(forward, backward),
+        "scale": scene.scale,
         "fscore": {tau_key(tau): fscore(forward, backward, tau) for tau in FSCORE_TAUS},
         "normal_consistency": normal_consistency(points, normals, scene.points[on], scene.normals[on]),
     }
-    values = {"Chamfer distance": metrics["cd"], "normal consistency": metrics["normal_consistency"],
+    values = {"Chamfer distance": metrics["cd"], "Chamfer-L1": metrics["cd_l1"],
+              "normal consistency": metrics["normal_consistency"],
               **{f"F-score at {tau}": value for tau, value in metrics["fscore"].items()}}
     for name, value in values.items():
         if not np.isfinite(value):
@@ -148,6 +188,47 @@ def summary(per_scene: Sequence[dict], failures: Sequence[dict]) -> dict:
         "normal_consistency": {"mean": nc_mean, "std": nc_std},
         "num_scenes": len(per_scene) + len(failures), "num_failures": len(failures),
     }
+
+
+def check_convention(convention: str) -> None:
+    """ValueError naming the choices unless ``convention`` is one of ``CONVENTIONS``."""
+    if convention not in CONVENTIONS:
+        raise ValueError(f"unknown Chamfer convention {convention!r}; choose from {', '.join(CONVENTIONS)}")
+
+
+def scene_chamfer(entry: dict, convention: str) -> float | None:
+    """A per-scene entry's Chamfer in ``convention`` (the module docstring), None where the entry
+    lacks the field it needs (scored before ``cd_l1`` and ``scale`` were recorded)."""
+    check_convention(convention)
+    if CONVENTION_FIELDS[convention] not in entry:
+        return None
+    if convention == "pytorch3d":
+        return 2.0 * entry["cd"]
+    if convention == "mm":
+        return entry["cd"] * 1e3 * entry["scale"] ** 2
+    return entry[CONVENTION_FIELDS[convention]]
+
+
+def summary_in_convention(summary: dict, per_scene: Sequence[dict] | None, convention: str) -> dict:
+    """``summary`` (a method's, a group's) with its ``cd_mean`` and ``cd_std`` in ``convention``.
+
+    ``paper``: as it is; ``pytorch3d``: both doubled, exactly; ``l1``, ``mm``:
+    recomputed from ``per_scene``, the summary's successful scenes. Where they
+    are not recorded (``per_scene`` None, or an entry without the field),
+    ``cd_mean`` and ``cd_std`` are None and ``unavailable`` says why.
+    """
+    check_convention(convention)
+    if convention == "paper":
+        return dict(summary)
+    if convention == "pytorch3d":
+        doubled = lambda value: None if value is None else 2.0 * value  # noqa: E731
+        return {**summary, "cd_mean": doubled(summary["cd_mean"]), "cd_std": doubled(summary["cd_std"])}
+    field = CONVENTION_FIELDS[convention]
+    values = None if per_scene is None else [scene_chamfer(entry, convention) for entry in per_scene]
+    if values is None or any(value is None for value in values):
+        return {**summary, "cd_mean": None, "cd_std": None, "unavailable": f"no per-scene {field}"}
+    cd_mean, cd_std = mean_std(values)
+    return {**summary, "cd_mean": cd_mean, "cd_std": cd_std}
 
 
 def group_summary(per_scene: Sequence[dict], failures: Sequence[dict],

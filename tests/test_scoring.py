@@ -161,3 +161,62 @@ def test_nominal_shape_score_of_a_grown_sphere_is_the_squared_gap():
     assert list(scores) == [(0, 0)]
     slack = (4 * np.pi * (1.0 + gap) ** 2 + 4 * np.pi) / (2 * np.pi * count)  # as above
     assert scores[(0, 0)] == pytest.approx(1e3 * (gap**2 + slack), rel=0.03)
+
+
+def brute_force_distances(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unsquared nearest distances a -> b (n,) and b -> a (m,) from numpy's all-pairs (n, m) grid."""
+    grid = np.sqrt(np.sum((a[:, None, :].astype(np.float64) - b[None, :, :]) ** 2, axis=-1))
+    return grid.min(axis=1), grid.min(axis=0)
+
+
+def scattered_case(seed: int, scale: float) -> tuple[SurfacePoints, Scene]:
+    """A 300-point cloud against a 200-point scene surface of another shape, metres = normalised x scale."""
+    rng = np.random.default_rng(seed)
+    cloud = rng.normal(size=(300, 3)) * [0.3, 0.2, 0.1]
+    scene = sphere_scene(0.5, count=200, seed=seed).replace(scale=scale)
+    return SurfacePoints(cloud, cloud / np.linalg.norm(cloud, axis=1, keepdims=True)), scene
+
+
+@pytest.mark.parametrize("seed, scale", [(0, 0.137), (1, 2.5)])
+def test_every_convention_matches_an_all_pairs_brute_force(seed, scale):
+    cloud, scene = scattered_case(seed, scale)
+    # SurfacePoints scored with num_points = its size draw every point once (a permutation), so the
+    # reference needs no sampling: all-pairs distances of the cloud itself.
+    entry = scoring.score(cloud, scene, num_points=len(cloud.points))
+    forward, backward = brute_force_distances(np.asarray(cloud.points, np.float32), scene.surface)
+    squared = 0.5 * (np.mean(forward**2) + np.mean(backward**2))
+    millimetres_forward, millimetres_backward = 1e3 * scale * forward, 1e3 * scale * backward
+    expected = {
+        "paper": 1e3 * squared,
+        "pytorch3d": 1e3 * (np.mean(forward**2) + np.mean(backward**2)),
+        "l1": 1e3 * 0.5 * (np.mean(forward) + np.mean(backward)),
+        "mm": 0.5 * (np.mean(millimetres_forward**2) + np.mean(millimetres_backward**2)),
+    }
+    assert entry["scale"] == scale
+    for convention, value in expected.items():
+        assert scoring.scene_chamfer(entry, convention) == pytest.approx(value, rel=1e-9), convention
+    assert scoring.scene_chamfer(entry, "pytorch3d") == 2 * scoring.scene_chamfer(entry, "paper")
+
+
+def test_summary_in_convention_doubles_exactly_recomputes_l1_and_mm_and_refuses_to_guess():
+    entries = [scoring.score(*scattered_case(seed, scale), num_points=300) for seed, scale in ((0, 0.1), (1, 0.3))]
+    entries = [{"object_id": 0, "deform_id": seed, **entry} for seed, entry in enumerate(entries)]
+    summary = scoring.summary(entries, [])
+    doubled = scoring.summary_in_convention(summary, None, "pytorch3d")  # needs no per-scene record
+    assert (doubled["cd_mean"], doubled["cd_std"]) == (2 * summary["cd_mean"], 2 * summary["cd_std"])
+    assert scoring.summary_in_convention(summary, entries, "paper") == summary
+    for convention in ("l1", "mm"):
+        values = [scoring.scene_chamfer(entry, convention) for entry in entries]
+        converted = scoring.summary_in_convention(summary, entries, convention)
+        assert (converted["cd_mean"], converted["cd_std"]) == pytest.approx((np.mean(values), np.std(values)))
+        assert converted["fscore"] == summary["fscore"] and "unavailable" not in converted
+    # A run scored before cd_l1 and scale were recorded: the convention is unavailable, never invented.
+    old = [{key: value for key, value in entry.items() if key not in ("cd_l1", "scale")} for entry in entries]
+    for convention, field in (("l1", "cd_l1"), ("mm", "scale")):
+        assert scoring.scene_chamfer(old[0], convention) is None
+        for per_scene in (old, None):
+            converted = scoring.summary_in_convention(summary, per_scene, convention)
+            assert converted["cd_mean"] is None and converted["cd_std"] is None
+            assert converted["unavailable"] == f"no per-scene {field}"
+    with pytest.raises(ValueError, match="unknown Chamfer convention 'l2'; choose from paper, pytorch3d, l1, mm"):
+        scoring.scene_chamfer(entries[0], "l2")

@@ -133,6 +133,7 @@ def check_schema(document: dict, out_dir: Path, num_test: int, methods: tuple[st
             assert isinstance(scene["object_id"], int)
             assert scene["deform_id"] is None or isinstance(scene["deform_id"], int)
             assert isinstance(scene["cd"], float) and np.isfinite(scene["cd"])
+            assert np.isfinite(scene["cd_l1"]) and scene["scale"] > 0  # what the l1 and mm conventions read
             assert (out_dir / scene["mesh"]).is_file()
         cds = [scene["cd"] for scene in entry["per_scene"]]
         if cds:
