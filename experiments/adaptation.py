@@ -103,14 +103,15 @@ def base_split(dataset: Dataset, target: int) -> common.NamedSplit:
 
 
 def retraining_entry(out_dir: Path, identity: dict, method: str = "ssd") -> dict | None:
-    """``method``'s entry of the ordinary object_gen run of the same split in ``out_dir``, or None if
-    absent."""
+    """``method``'s entry of the ordinary object_gen run of the same split in ``out_dir`` (its summary,
+    seconds and per-scene scores, which the report's other Chamfer conventions read), or None if absent."""
     document = common.harness_document(out_dir / common.METRICS_FILE)
     if document is None or common.identity_differences(document, identity) or method not in document["methods"]:
         return None
     entry = document["methods"][method]
     return {"cd_mean": entry["cd_mean"], "cd_std": entry["cd_std"], "train_seconds": entry["train_seconds"],
-            "num_failures": entry["num_failures"], "source": str(Path(out_dir.name) / common.METRICS_FILE)}
+            "num_failures": entry["num_failures"], "per_scene": entry["per_scene"],
+            "source": str(Path(out_dir.name) / common.METRICS_FILE)}
 
 
 def render_table(document: dict) -> str:

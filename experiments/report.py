@@ -1,4 +1,4 @@
-"""Gathers every ``metrics.json`` under ``results/`` into ``results/REPORT.md``.
+"""Gathers every ``metrics.json`` under ``results/`` into ``results/REPORT.md`` (``REPORT_<convention>.md``).
 
 The page holds the paper's four tables with the paper's numbers and ours
 side by side (Table III with *No deformed* as k = 0, for the paper's target
@@ -8,9 +8,16 @@ runs fill the same cell (same experiment, split and options), the newest
 one (by its ``finished`` time) is shown and all are listed; ``--preset``
 fills the tables from the runs of one training budget only (every run is
 still listed); ``--data`` keeps only the runs of one dataset (a second
-simulator seed, say), in the tables and in the list.
+simulator seed, say), in the tables and in the list. ``--convention`` gives
+every Chamfer of Tables I-III, the metrics table, the adaptation table and the
+run list in another convention (``ssd_jax.scoring.CONVENTIONS``; default the
+paper's), from the same per-scene records, into ``REPORT_<convention>.md``:
+the paper's numbers doubled exactly for ``pytorch3d``, none for ``l1`` and
+``mm``; a cell whose run did not record what the convention needs says
+"unavailable". State estimation and the VIRDO probes stay in the paper's.
 
     python -m experiments.report [--results DIR] [--preset paper|cpu|smoke] [--data FILE_NAME]
+                                 [--convention paper|pytorch3d|l1|mm]
     python -m experiments.report --check [--results DIR]
     python -m experiments.report --readme [--results DIR]
 
@@ -31,7 +38,7 @@ from pathlib import Path
 
 from experiments import cli, paper_numbers, tables
 from experiments.common import EXPERIMENT_PRESETS, RESULTS_ROOT
-from ssd_jax import provenance
+from ssd_jax import provenance, scoring
 from ssd_jax.io import markdown_table, read_json, write_text
 
 REPORT_NAME = "REPORT.md"
@@ -74,12 +81,21 @@ def source_line(cells: dict) -> str:
     return "\nCells from " + ("; ".join(parts) if parts else "no run yet") + ".\n"
 
 
+def report_name(convention: str) -> str:
+    """REPORT.md for the paper's convention, REPORT_<convention>.md for another."""
+    return REPORT_NAME if convention == scoring.DEFAULT_CONVENTION else f"REPORT_{convention}.md"
+
+
 def comparison(label: str, method: str, paper: tuple[str, str] | str | None,
-               entry: dict | None) -> str | None:
-    """'- SSD, Highest: ours 1.2 vs paper 1.993: at or below the paper', None if a side is missing."""
+               entry: dict | None, convention: str = scoring.DEFAULT_CONVENTION) -> str | None:
+    """'- SSD, Highest: ours 1.2 vs paper 1.993: at or below the paper', None if a side is missing
+    (the paper's number in ``convention``: ``tables.paper_number``)."""
     if paper is None or entry is None or entry["cd_mean"] is None:
         return None
-    published = paper_numbers.value(paper[0] if isinstance(paper, tuple) else paper)
+    published = tables.paper_number(paper[0] if isinstance(paper, tuple) else paper, convention)
+    if published is None:
+        return None
+    published = paper_numbers.value(published)
     ours = entry["cd_mean"]
     verdict = ("at or below the paper" if ours <= published
                else f"{ours / published:.2f}x the paper")
@@ -88,8 +104,9 @@ def comparison(label: str, method: str, paper: tuple[str, str] | str | None,
             f"{published:g}: {verdict}")
 
 
-def comparisons(table_one, table_two: dict, table_three: dict) -> list[str]:
-    """Every filled cell of Tables I-III set against the paper's mean."""
+def comparisons(table_one, table_two: dict, table_three: dict,
+                convention: str = scoring.DEFAULT_CONVENTION) -> list[str]:
+    """Every filled cell of Tables I-III set against the paper's mean, both in ``convention``."""
     lines = []
     for method in tables.ROW_ORDER:
         if table_one is not None:
@@ -97,16 +114,33 @@ def comparisons(table_one, table_two: dict, table_three: dict) -> list[str]:
             for group in ("nominal", "deformed"):
                 lines.append(comparison(f"Table I {group}", method,
                                         paper_numbers.table_i(method, group),
-                                        None if entry is None else entry[group]))
+                                        None if entry is None else entry[group], convention))
         for split, (_, document) in table_two.items():
             lines.append(comparison(f"Table II {split}", method,
                                     paper_numbers.table_ii(method, split),
-                                    document["methods"].get(method)))
+                                    document["methods"].get(method), convention))
         for k, (_, document) in table_three.items():
             label = "No deformed" if k == 0 else f"Table III k = {k}"
             lines.append(comparison(label, method, paper_numbers.object_gen(method, k),
-                                    document["methods"].get(method)))
+                                    document["methods"].get(method), convention))
     return [line for line in lines if line is not None]
+
+
+def convention_lines(convention: str) -> list[str]:
+    """The page's statement of its Chamfer convention, and what it means for the paper's side."""
+    lines = [f"Chamfer convention `{convention}`: {scoring.CONVENTIONS[convention]}; mean ± std over test "
+             "scenes (failures counted apart, never dropped). Paper: the SSD paper, Section V, whose numbers "
+             "are in the `paper` convention (docs/chamfer_conventions.md)."]
+    if convention == "pytorch3d":
+        lines.append("The paper's numbers are shown doubled, exactly.")
+    elif convention != scoring.DEFAULT_CONVENTION:
+        lines.append(f"The paper's numbers cannot be converted into `{convention}`: its cells read "
+                     f"\"none in {convention}\". A cell of ours reads \"unavailable: no per-scene "
+                     f"{scoring.CONVENTION_FIELDS[convention]}\" where its run was scored before that field was "
+                     "recorded; rerunning the experiment fills it.")
+    if convention != scoring.DEFAULT_CONVENTION:
+        lines.append("State estimation and the VIRDO probes stay in the paper's convention.")
+    return [" ".join(lines) + "\n"]
 
 
 def probes_table(probes: list[tuple[Path, dict]]) -> str:
@@ -138,26 +172,27 @@ def same_data(recorded: str | None, data: str | None) -> bool:
     return data is None or (recorded is not None and (recorded == data or Path(recorded).name == Path(data).name))
 
 
-def build_report(results_root: Path, preset: str | None = None, data: str | None = None) -> str:
+def build_report(results_root: Path, preset: str | None = None, data: str | None = None,
+                 convention: str = scoring.DEFAULT_CONVENTION) -> str:
     """The markdown of REPORT.md for the runs under ``results_root``.
 
     With ``preset`` the tables and the run list hold only runs of that preset,
     with ``data`` only runs of that dataset (its recorded name or file name);
-    None = any.
+    None = any. Chamfer in ``convention`` (``tables.document_in_convention``).
     """
     results_root = Path(results_root)
-    every_run = [(p, d) for p, d in find_documents(results_root) if same_data(d.get("data"), data)]
+    every_run = [(p, tables.document_in_convention(d, convention))
+                 for p, d in find_documents(results_root) if same_data(d.get("data"), data)]
     found = [(p, d) for p, d in every_run if preset is None or d.get("preset") == preset]
     shown: list[tuple[Path, dict]] = []
     budget = "any preset" if preset is None else f"preset `{preset}` only"
     lines = ["# Results: the paper's tables, its numbers beside ours\n",
-             "Chamfer distance x 1e3 on normalised coordinates, mean ± std over test scenes "
-             "(failures counted apart, never dropped). Paper: the SSD paper, Section V. "
+             *convention_lines(convention),
              f"Tables from runs of {budget}; every run is listed below.\n"]
 
     table_one = newest(select(found, "shape_recon"))
     lines += ["## Table I: shape reconstruction with known deformations\n",
-              tables.table_i(None if table_one is None else table_one[1]),
+              tables.table_i(None if table_one is None else table_one[1], convention),
               source_line({} if table_one is None else {"known": table_one})]
     shown += [table_one] if table_one else []
 
@@ -167,7 +202,7 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
         if chosen:
             table_two[split] = chosen
     lines += ["## Table II: force generalisation\n",
-              tables.table_ii({split: doc for split, (_, doc) in table_two.items()}),
+              tables.table_ii({split: doc for split, (_, doc) in table_two.items()}, convention),
               source_line(table_two)]
     shown += list(table_two.values())
 
@@ -181,7 +216,7 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
             table_three[k] = chosen
     lines += [f"## Table III and *No deformed* (k = 0): object generalisation, target object "
               f"{target}\n",
-              tables.table_iii({k: doc for k, (_, doc) in table_three.items()}),
+              tables.table_iii({k: doc for k, (_, doc) in table_three.items()}, convention),
               source_line({f"k = {k}": item for k, item in table_three.items()})]
     shown += list(table_three.values())
     other_targets = sorted({d["options"]["target"] for _, d in object_runs} - {target})
@@ -193,7 +228,7 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
             if chosen:
                 cells[k] = chosen
         lines += [f"### Target object {other} (the paper's numbers are for object {target})\n",
-                  tables.table_iii({k: doc for k, (_, doc) in cells.items()}),
+                  tables.table_iii({k: doc for k, (_, doc) in cells.items()}, convention),
                   source_line({f"k = {k}": item for k, item in cells.items()})]
         shown += list(cells.values())
 
@@ -206,7 +241,7 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
               "Tables I-III again, with the F-score at tau = 0.01 and 0.02 (normalised units) and the "
               "normal consistency (mean |cos| of nearest pairs, both ways), from the same samples as "
               "the Chamfer distance; mean ± std over the successful scenes.\n",
-              tables.metrics_table(columns) if columns else "No run yet.\n"]
+              tables.metrics_table(columns, convention) if columns else "No run yet.\n"]
 
     table_four = newest(select(found, "efficiency"))
     lines += ["## Table IV: model efficiency\n",
@@ -220,7 +255,7 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
                      + ", ".join(f"{m}: `{e['source_metrics'] or 'trained by efficiency'}`"
                                  for m, e in document["methods"].items()) + ".\n")
 
-    lines += beyond_the_paper(found)
+    lines += beyond_the_paper(found, convention)
 
     probes = select(found, "virdo_probe")
     if probes:
@@ -229,9 +264,12 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
                   "the last record (per-object ranges) and the nominal meshes. A true SDF has "
                   "surface slope 1 and interior negative 1.\n", probes_table(probes)]
 
-    lines += ["## Ours against the paper (mean CD x 1e3)\n"]
-    lines += comparisons(table_one, table_two, table_three) or ["No filled cell yet."]
-    lines += ["", "## Every run\n", runs_table(every_run)]
+    lines += [f"## Ours against the paper (mean {tables.CD_LABELS[convention]})\n"]
+    if convention not in tables.PAPER_FACTORS:
+        lines.append(f"The paper has no numbers in `{convention}`.")
+    else:
+        lines += comparisons(table_one, table_two, table_three, convention) or ["No filled cell yet."]
+    lines += ["", "## Every run\n", runs_table(every_run, convention)]
     data_files = sorted({d["data"] for _, d in every_run if "data" in d})
     lines += ["Data: " + ", ".join(f"`{path}`" for path in data_files) + "\n"]
     lines.append("## Figures\n")
@@ -241,9 +279,10 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
     return "\n".join(lines)
 
 
-def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
-    """Sections of the runs beyond the paper's tables: state estimation (each run's table) and new
-    objects without retraining (one row per adapted run: its CD and seconds beside retraining's)."""
+def beyond_the_paper(found: list[tuple[Path, dict]], convention: str = scoring.DEFAULT_CONVENTION) -> list[str]:
+    """Sections of the runs beyond the paper's tables: state estimation (each run's table, in the paper's
+    convention) and new objects without retraining (one row per adapted run: its CD and seconds beside
+    retraining's, the documents already in ``convention``)."""
     from experiments import adaptation, state_estimation
 
     lines = []
@@ -276,15 +315,16 @@ def beyond_the_paper(found: list[tuple[Path, dict]]) -> list[str]:
                   "Each method trained once without the target, then the target's code fitted to its k + 1 "
                   "training scenes with the networks frozen or, for SSD where a held-out training scene chose "
                   "it, with the networks fitted too (the choice's seconds apart), beside retraining on the "
-                  "split (CD x 1e3).\n",
+                  f"split ({tables.CD_LABELS[convention]}).\n",
                   markdown_table(["method", "target", "k", "fitted", "adapted", "adaptation s", "choosing s",
                                   "retrained", "retraining s", "run"], rows)]
     return lines
 
 
-def runs_table(found: list[tuple[Path, dict]]) -> str:
-    """One row per (run, method): options, preset, result, failures, training and wall times."""
-    header = ["run", "split", "options", "preset", "method", "CD x 1e3", "failed", "epochs",
+def runs_table(found: list[tuple[Path, dict]], convention: str = scoring.DEFAULT_CONVENTION) -> str:
+    """One row per (run, method): options, preset, result (the documents already in ``convention``),
+    failures, training and wall times."""
+    header = ["run", "split", "options", "preset", "method", tables.CD_LABELS[convention], "failed", "epochs",
               "training s", "run wall s"]
     rows = []
     for path, document in found:
@@ -383,7 +423,8 @@ def rewrite_readme(readme: Path, table: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    """Writes ``<results>/REPORT.md`` and returns its path; with ``--check``, exits with ``check``'s status."""
+    """Writes ``<results>/REPORT.md`` (``report_name``) and returns its path; with ``--check``, exits with
+    ``check``'s status."""
     parser = argparse.ArgumentParser(prog="python -m experiments.report",
                                      description="gather results/**/metrics.json into REPORT.md")
     parser.add_argument("--results", type=Path, default=None,
@@ -396,7 +437,12 @@ def main(argv: list[str] | None = None) -> Path:
                         help="fill the tables from runs of this preset only (default: any)")
     parser.add_argument("--data", default=None,
                         help="only runs of this dataset, by file name, e.g. sim_paper_seed1_v3.npz (default: any)")
+    parser.add_argument("--convention", choices=tuple(scoring.CONVENTIONS), default=scoring.DEFAULT_CONVENTION,
+                        help="the Chamfer convention of the tables (default: the paper's); another one writes "
+                             "REPORT_<convention>.md")
     args = parser.parse_args(argv)
+    if args.convention != scoring.DEFAULT_CONVENTION and (args.check or args.readme):
+        parser.error("--convention is for the report only: --check and --readme use the paper's")
     if args.check:
         raise SystemExit(check(args.results or COMMITTED_RESULTS))
     if args.readme:
@@ -406,8 +452,8 @@ def main(argv: list[str] | None = None) -> Path:
     args.results = args.results or RESULTS_ROOT
     if not Path(args.results).is_dir():
         raise SystemExit(f"{args.results} is not a folder; run an experiment first")
-    path = Path(args.results) / REPORT_NAME
-    write_text(build_report(args.results, args.preset, args.data), path)
+    path = Path(args.results) / report_name(args.convention)
+    write_text(build_report(args.results, args.preset, args.data, args.convention), path)
     print(f"wrote {path}")
     return path
 

@@ -64,5 +64,6 @@ def test_adapt_is_compared_with_the_retrained_run_named_by_retrained(stand_in, t
     document = adapt(stand_in, "--out", str(tmp_path / "mine"), "--retrained", str(retrained))
     comparison = document["adaptation"]["retraining"]
     assert comparison["cd_mean"] == ordinary["methods"]["ssd"]["cd_mean"]
+    assert comparison["per_scene"] == ordinary["methods"]["ssd"]["per_scene"]  # the report's conventions read them
     assert comparison["source"] == f"retrained/{common.METRICS_FILE}"
     assert adapt(stand_in, "--out", str(tmp_path / "alone"))["adaptation"]["retraining"] is None
