@@ -126,7 +126,7 @@ def comparisons(table_one, table_two: dict, table_three: dict,
     return [line for line in lines if line is not None]
 
 
-def convention_lines(convention: str) -> list[str]:
+def convention_note(convention: str) -> str:
     """The page's statement of its Chamfer convention, and what it means for the paper's side."""
     lines = [f"Chamfer convention `{convention}`: {scoring.CONVENTIONS[convention]}; mean ± std over test "
              "scenes (failures counted apart, never dropped). Paper: the SSD paper, Section V, whose numbers "
@@ -140,7 +140,7 @@ def convention_lines(convention: str) -> list[str]:
                      "recorded; rerunning the experiment fills it.")
     if convention != scoring.DEFAULT_CONVENTION:
         lines.append("State estimation and the VIRDO probes stay in the paper's convention.")
-    return [" ".join(lines) + "\n"]
+    return " ".join(lines)
 
 
 def probes_table(probes: list[tuple[Path, dict]]) -> str:
@@ -187,8 +187,7 @@ def build_report(results_root: Path, preset: str | None = None, data: str | None
     shown: list[tuple[Path, dict]] = []
     budget = "any preset" if preset is None else f"preset `{preset}` only"
     lines = ["# Results: the paper's tables, its numbers beside ours\n",
-             *convention_lines(convention),
-             f"Tables from runs of {budget}; every run is listed below.\n"]
+             f"{convention_note(convention)} Tables from runs of {budget}; every run is listed below.\n"]
 
     table_one = newest(select(found, "shape_recon"))
     lines += ["## Table I: shape reconstruction with known deformations\n",
