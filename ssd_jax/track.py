@@ -43,6 +43,7 @@ TRACKERS = {
 }
 EXPORTS = ("TrackConfig", "initial_state", "step", "tuning_grid")
 REFUSED_REACH = 1.0  # observed points this far (normalised units) past the frame [-1, 1]^3 refuse the frame
+FORCE_LIMIT_FACTOR = 2.0  # force_limit_of: frames may carry up to this times the largest training |force|
 
 
 def tracker_module(method: str) -> ModuleType:
@@ -54,6 +55,13 @@ def tracker_module(method: str) -> ModuleType:
     if missing:
         raise TypeError(f"{TRACKERS[method]} does not export {', '.join(missing)}")
     return module
+
+
+def force_limit_of(ranges: dict, object_id: int) -> float | None:
+    """FORCE_LIMIT_FACTOR times the largest |force| of the object's deformed training scenes
+    (``ranges``: ``methods.training_range``'s document), or None where it has none."""
+    entry = ranges.get(str(object_id), {})
+    return FORCE_LIMIT_FACTOR * entry["force_norm"][1] if "force_norm" in entry else None
 
 
 def frame_problem(observed, force, force_limit: float) -> str | None:

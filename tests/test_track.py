@@ -121,7 +121,7 @@ def test_the_anchor_correction_keeps_a_watertight_mesh_on_the_observed_plane():
         assert isinstance(mesh, trimesh.Trimesh) and mesh.is_watertight
         # the anchor is the plane its own code renders, so its correction moves no vertex off the plane
         np.testing.assert_allclose(mesh.vertices[:, 2], nominal_height, atol=1e-3)
-    assert list(tracker.state.context.offsets) == [0]  # computed once for the one anchor
+    assert list(tracker.state.context.offsets) == [0]  # computed at the start, for the one training scene
     without = Tracker(with_records(model, None), 0, config)
     assert without.state.context.records is None  # a run without records is tracked uncorrected
 

@@ -138,3 +138,13 @@ def test_simulate_sequences_solves_each_object_once_in_the_order_asked():
         assert np.sqrt(np.mean(gap**2)) < 0.05  # the full-load frame is the scene's surface (sampled apart)
     with pytest.raises(ValueError, match="no deformation 999"):
         simulate_sequences("tiny", 0, [(0, 999)], options, progress=False)
+
+
+def test_visibility_levels_see_all_then_less(simulation):
+    counts = {}
+    for level in ("full", "camera", "occluded"):
+        options = SequenceOptions(up=1, down=0, visibility=level, surface_points=800)
+        counts[level] = len(scene_sequence(simulation, simulation.load_cases[0].deform_id, options).observed[0])
+    assert counts["full"] == 800 > counts["camera"] > counts["occluded"] >= counts["camera"] // 2 - 1
+    with pytest.raises(ValueError, match="unknown visibility 'side'"):
+        SequenceOptions(visibility="side")

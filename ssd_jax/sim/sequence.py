@@ -13,7 +13,8 @@ affine, so the relation holds in the normalised frame too.
 Each frame is observed as ``ssd_jax.data.partial`` observes a scene: a fixed
 draw of ``surface_points`` points on the surface (area-uniform on the rest
 mesh, carried by the deformation, so each point is one material point), the
-ones a depth camera sees (hidden point removal), then Gaussian noise of
+ones seen at the ``visibility`` level (``camera``: what a depth camera sees,
+by hidden point removal; ``full``; ``occluded``), then Gaussian noise of
 ``noise_std`` and, optionally, a share ``outlier_fraction`` of the frame's
 points replaced by stray points drawn in the camera's frustum. The camera is
 the scene's state-estimation camera (``partial.camera_position`` of
@@ -52,6 +53,7 @@ class SequenceOptions:
     outlier_fraction: float = 0.0  # share of each frame's points replaced by stray points in the frustum
     orbit_degrees: float = 0.0  # the camera's azimuth step per frame about the long axis (0: fixed)
     surface_points: int = 10_000  # points of the surface draw the camera sees and each frame is scored on
+    visibility: str = "camera"  # a level of ssd_jax.data.partial: full, camera, occluded
     seed: int = 0  # the observation seed
 
     def __post_init__(self):
@@ -63,6 +65,9 @@ class SequenceOptions:
             raise ValueError(f"outlier_fraction must be in [0, 1), got {self.outlier_fraction}")
         if not np.isfinite(self.orbit_degrees):
             raise ValueError(f"orbit_degrees must be finite, got {self.orbit_degrees}")
+        if self.visibility not in partial.VISIBILITY_LEVELS:
+            levels = ", ".join(partial.VISIBILITY_LEVELS)
+            raise ValueError(f"unknown visibility {self.visibility!r}; choose from {levels}")
         if not (isinstance(self.surface_points, int) and self.surface_points >= 4):
             raise ValueError(f"surface_points must be an integer >= 4, got {self.surface_points}")
 
@@ -110,11 +115,17 @@ def frustum_outliers(camera: np.ndarray, seen: np.ndarray, count: int, rng: np.r
     return camera + distance[:, None] * rays  # each ray's component along the axis is 1: depth = distance
 
 
-def observe_frame(surface: np.ndarray, camera: np.ndarray, noise_std: float, outlier_fraction: float,
-                  rng: np.random.Generator) -> np.ndarray:
-    """(N, 3) float32 what the camera sees of a surface cloud (P, 3): the visible points, noise added,
-    a share ``outlier_fraction`` of them replaced by ``frustum_outliers``, in a shuffled order."""
-    seen = surface[partial.visible_mask(surface, camera)].astype(np.float64)
+def observe_frame(surface: np.ndarray, camera: np.ndarray, visibility: str, hide_tip: bool, noise_std: float,
+                  outlier_fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) float32 what the camera sees of a surface cloud (P, 3) at a ``partial`` visibility level
+    (``occluded``: the tip or, with ``hide_tip`` False, the handle half hidden too), noise added, a
+    share ``outlier_fraction`` of the points replaced by ``frustum_outliers``, in a shuffled order."""
+    seen = np.asarray(surface, np.float64)
+    if visibility != "full":
+        seen = seen[partial.visible_mask(seen, camera)]
+    if visibility == "occluded":
+        middle = np.median(seen[:, 2])
+        seen = seen[seen[:, 2] < middle] if hide_tip else seen[seen[:, 2] >= middle]
     if noise_std > 0:
         seen = seen + rng.normal(0.0, noise_std, seen.shape)
     strays = int(round(outlier_fraction * len(seen)))
@@ -141,14 +152,17 @@ def scene_sequence(simulation: ObjectSimulation, deform_id: int, options: Sequen
     draw_rng = np.random.default_rng([options.seed, simulation.object_id, deform_id + 1, 2**31])
     surface_faces, weights = surface_draw(rest, faces, options.surface_points, draw_rng)
     fraction = load_fractions(options.up, options.down)
-    base_camera = partial.camera_position(partial.scene_rng(options.seed, simulation.object_id, deform_id))
+    scene_rng = partial.scene_rng(options.seed, simulation.object_id, deform_id)
+    base_camera = partial.camera_position(scene_rng)
+    hide_tip = bool(scene_rng.integers(2))  # drawn as partial.observe draws it
     cameras, observed = [], []
     for frame, share in enumerate(fraction):
         vertices = rest + share * displacement
         surface = np.einsum("pk,pkd->pd", weights, vertices[faces[surface_faces]])
         camera = orbit(base_camera, frame * options.orbit_degrees)
         rng = frame_rng(options.seed, simulation.object_id, deform_id, frame)
-        observed.append(observe_frame(surface, camera, options.noise_std, options.outlier_fraction, rng))
+        observed.append(observe_frame(surface, camera, options.visibility, hide_tip, options.noise_std,
+                                      options.outlier_fraction, rng))
         cameras.append(camera)
     force = simulation.load_cases[state - 1].force
     return FrameSequence(

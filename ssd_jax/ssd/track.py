@@ -35,7 +35,8 @@ breaking near-ties) gives every vertex the offset that takes SSD's own
 rendering of A, v_A = x + OD(x; z_A), to the nearest kept point of A's true
 surface; the frame's vertices are x + OD(x; z) + (P_A(v_A) - v_A): SSD's
 error at A's shape removed, its change of shape away from A kept. The
-offsets are computed once per anchor and kept.
+offsets of every training scene of the object are computed when the track
+starts, so no frame waits for them.
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ class Context:
     template_vertices: jax.Array  # (V, 3) float32
     patch_codes: jax.Array  # (K, c) the candidate patches' contact codes
     records: retrieval.SceneRecords | None  # the run's training scenes (None: no correction)
-    offsets: dict  # anchor row -> (V, 3) float32 offsets, filled as anchors are first used
+    offsets: dict  # record row of the object -> its (V, 3) float32 offsets (``anchor_offsets``)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,8 +189,10 @@ def initial_state(model: TrainedModel, object_id: int, config: TrackConfig) -> S
                                                       jnp.zeros(3, jnp.float32), nominal_code))
     patches = candidate_patches(nominal_patch, nominal_surface, config.candidates, config.seed)
     records = model.extras.get("scene_memory") if config.correction == "anchor" else None
+    rows = [] if records is None else np.flatnonzero(records.object_id == object_id).tolist()
+    offsets = {row: anchor_offsets(params, template_vertices, jnp.int32(object_id), records, row) for row in rows}
     context = Context(params, jnp.int32(object_id), template, template_vertices,
-                      jitted_contact_codes(params, jnp.asarray(patches)), records, {})
+                      jitted_contact_codes(params, jnp.asarray(patches)), records if rows else None, offsets)
     return State(context, config)
 
 
@@ -218,18 +221,15 @@ def search(state: State, force: jax.Array, draw: jax.Array) -> tuple[jax.Array, 
     return (cold_code, cold_loss) if not np.isfinite(loss) or cold_loss < loss else (code, loss)
 
 
-def anchor_offsets(context: Context, row: int) -> np.ndarray:
-    """(V, 3) float32: per template vertex, the move from SSD's rendering of anchor row ``row`` to the
-    nearest kept point of its true surface (computed once per row)."""
-    if row not in context.offsets:
-        records = context.records
-        anchor_z, _ = anchor_codes(context.params, jnp.asarray(records.contact[row]),
-                                            jnp.asarray(records.contact_mask[row]), jnp.asarray(records.force[row]))
-        rendered = np.asarray(render_force_code(context.params, context.template_vertices, context.object_id,
-                                                anchor_z), np.float64)
-        _, nearest = records.tree(row).query(rendered)
-        context.offsets[row] = (records.surface[row][nearest] - rendered).astype(np.float32)
-    return context.offsets[row]
+def anchor_offsets(params: dict, template_vertices: jax.Array, object_id: jax.Array,
+                   records: retrieval.SceneRecords, row: int) -> np.ndarray:
+    """(V, 3) float32: per template vertex, the move from SSD's rendering of record row ``row`` to the
+    nearest kept point of its true surface."""
+    anchor_z, _ = anchor_codes(params, jnp.asarray(records.contact[row]), jnp.asarray(records.contact_mask[row]),
+                               jnp.asarray(records.force[row]))
+    rendered = np.asarray(render_force_code(params, template_vertices, object_id, anchor_z), np.float64)
+    _, nearest = records.tree(row).query(rendered)
+    return (records.surface[row][nearest] - rendered).astype(np.float32)
 
 
 def step(model: TrainedModel, state: State, force: np.ndarray,
@@ -246,7 +246,7 @@ def step(model: TrainedModel, state: State, force: np.ndarray,
         anchor = robust_best_fit(context.records, int(context.object_id), observed, force, config.loss,
                                  config.anchor_fit_tolerance, config.anchor_observed_points, config.seed)
         if anchor is not None:
-            vertices = vertices + anchor_offsets(context, anchor)
+            vertices = vertices + context.offsets[anchor]
     next_state = dataclasses.replace(state, code=code, loss=loss, frame=state.frame + 1)
     return to_mesh(vertices, context.template), next_state
 
