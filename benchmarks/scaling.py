@@ -16,7 +16,13 @@ over one device at the same object count.
 Devices: the machine's own where it has several (GPUs); on a CPU, JAX's
 forced host devices (``jax_num_cpu_devices``), which share the same cores,
 so that their figures show the cost of the split rather than a gain. A count
-above what the machine has is skipped and listed.
+above what the machine has is skipped and listed. The host devices are asked
+for only where the user left the choice open (``host_device_request``): not
+under ``JAX_PLATFORMS`` naming another platform first, nor over a CPU device
+count of the user's own (``--xla_force_host_platform_device_count`` in
+``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``). With no platform named, JAX may still
+pick a GPU; the request then shapes only the CPU backend, which the steps do
+not use, and the JSON's ``forced_host_devices`` is false.
 
 Objects: the simulator's objects replicated with new seeds: 24 objects of
 the ``paper`` data are its 6 utensils simulated with seeds 0 to 3 (each
@@ -31,6 +37,7 @@ printed either way), with the same run's matmul reference (``machine``).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import jax
@@ -165,10 +172,32 @@ def table(results: list[dict]) -> str:
     return markdown_table(TABLE_HEADER, rows)
 
 
+def host_device_request(count: int, platforms: str | None, xla_flags: str, num_cpu_devices: int) -> int | None:
+    """The CPU device count to ask JAX for: ``count``, or None where the choice is the user's.
+
+    ``platforms``: ``jax_platforms`` (``JAX_PLATFORMS``; None or '' = JAX's own
+    choice); None when it names another platform first ('cuda', 'cuda,cpu').
+    ``xla_flags``: ``XLA_FLAGS``; None when it sets
+    ``--xla_force_host_platform_device_count``. ``num_cpu_devices``:
+    ``jax_num_cpu_devices`` (``JAX_NUM_CPU_DEVICES``, -1 = unset); None when set.
+    """
+    first = (platforms or "").split(",")[0].strip()
+    if first not in ("", "cpu"):
+        return None
+    if "--xla_force_host_platform_device_count" in xla_flags or num_cpu_devices >= 0:
+        return None
+    return count
+
+
 def force_host_devices(count: int) -> bool:
-    """Asks JAX for ``count`` CPU devices (before its backend starts); False where it has started."""
+    """Asks JAX for ``count`` CPU devices before its backend starts, where ``host_device_request`` says so;
+    False where it did not (the user's choice, or a backend already started)."""
+    wanted = host_device_request(count, jax.config.jax_platforms, os.environ.get("XLA_FLAGS", ""),
+                                 jax.config.jax_num_cpu_devices)
+    if wanted is None:
+        return False
     try:
-        jax.config.update("jax_num_cpu_devices", count)
+        jax.config.update("jax_num_cpu_devices", wanted)
     except RuntimeError:
         return False
     return True
