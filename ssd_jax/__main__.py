@@ -11,6 +11,7 @@
                                          --out mesh.ply [--overwrite]
     python -m ssd_jax [--debug] view --run RUN [--data PATH] [--compare RUN ...] [--host 127.0.0.1] [--port P]
                                      [--save-dir DIR]
+    python -m ssd_jax [--debug] track --run RUN --object K --sequence FILE --out meshes/ [--overwrite]
 
 A force is three numbers in any float notation, comma- or space-separated
 (``--force -1.2e+00,3,4`` or ``--force -1.2e+00 3 4``).
@@ -70,7 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax import distributed, host_memory, methods, run_folder, scoring, viewer
+from ssd_jax import distributed, host_memory, methods, run_folder, scoring, track_command, viewer
 from ssd_jax.console import USER_ERRORS, bounded_int, one_line, one_line_output
 from ssd_jax.io import export_mesh, read_json, write_json, written_by_export_mesh
 from ssd_jax.data.fingerprint import data_fingerprint
@@ -544,6 +545,8 @@ def main(argv: list[str] | None = None) -> None:
     view = commands.add_parser("view", help="serve the interactive viewer of an SSD run (viser, in the browser)")
     viewer.add_options(view)
     view.set_defaults(handler=viewer.command_view)
+
+    track_command.add_parser(commands)
 
     args = parser.parse_args(argv)
     with one_line_output(args.debug, f"(python -m ssd_jax --debug {args.command} ... shows the traceback)"):

@@ -13,6 +13,7 @@ weights each), which moves with the surface.
     write_sequence(sequence, "seq.npz")        # atomically
     points, force = sequence.observed[t], sequence.force[t]
     truth = sequence.surface(t)                # (P, 3) ground-truth cloud of frame t
+    normals = sequence.surface_normals(t)      # (P, 3) its unit normals
     mesh = sequence.mesh(t)                    # the frame's ground-truth mesh
 
 The file is an ``.npz`` read by ``ssd_jax.data.checked_npz`` (npy headers
@@ -114,6 +115,12 @@ class FrameSequence:
         """(P, 3) float32 ground-truth cloud of ``frame``: the fixed draw of points on its mesh."""
         corners = self.vertices(frame)[np.asarray(self.faces)[self.surface_faces]]  # (P, 3, 3)
         return np.einsum("pk,pkd->pd", np.asarray(self.surface_weights, np.float64), corners).astype(np.float32)
+
+    def surface_normals(self, frame: int) -> np.ndarray:
+        """(P, 3) float32 unit normals of the ground-truth cloud of ``frame``: its triangles' normals."""
+        corners = self.vertices(frame)[np.asarray(self.faces)[self.surface_faces]]
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        return (normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
 def _arrays(sequence: FrameSequence) -> dict[str, np.ndarray]:
