@@ -4,6 +4,9 @@ Layout (every entry a plain numpy array):
 
     format_version      ()      int, FORMAT_VERSION
     object_names        (n,)    unicode, may be empty
+    object_offsets      (n, 3)  float64, metres: where each object's normalised origin lies
+                                (``Dataset.object_offsets``); only where the dataset records them,
+                                so files without them, older ones included, keep the first layout
     num_scenes          ()      int
     scene{i}/object_id  ()      int
     scene{i}/deform_id  ()      int, -1 for a nominal scene
@@ -42,7 +45,7 @@ from ssd_jax.data.scene import ARRAY_FIELDS, DataError, Dataset, Scene
 from ssd_jax.io import write_atomically
 
 FORMAT_VERSION = 1
-TOP_FIELDS = ("format_version", "object_names", "num_scenes")
+TOP_FIELDS = ("format_version", "object_names", "object_offsets", "num_scenes")
 SCENE_FIELDS = ("object_id", "deform_id", "scale") + ARRAY_FIELDS
 SCENE_ENTRY = re.compile(r"scene(0|[1-9][0-9]*)/(\w+)")
 LAYOUT = "the dataset layout"
@@ -58,6 +61,8 @@ def save_npz(dataset: Dataset, path: str | os.PathLike) -> Path:
         "object_names": np.asarray(dataset.object_names, dtype=np.str_),
         "num_scenes": np.asarray(len(dataset.scenes)),
     }
+    if len(dataset.object_offsets):
+        entries["object_offsets"] = dataset.object_offsets
     for index, scene in enumerate(dataset.scenes):
         prefix = f"scene{index}/"
         entries[prefix + "object_id"] = np.asarray(scene.object_id)
@@ -115,9 +120,10 @@ def _dataset(archive: NpzArchive, path: Path) -> Dataset:
         missing = [f for f in SCENE_FIELDS if not archive.has(f"scene{index}/{f}")]
         if missing:
             raise DataError(f"{path}: missing field 'scene{index}/{missing[0]}'")
+    offsets = archive.array("object_offsets", REAL) if archive.has("object_offsets") else ()
     scenes = tuple(_scene(archive, index, path) for index in range(num_scenes))
     try:
-        return Dataset(scenes, tuple(str(n) for n in names))
+        return Dataset(scenes, tuple(str(n) for n in names), offsets)
     except DataError as error:
         raise DataError(f"{path}: {error}") from None
 

@@ -7,7 +7,9 @@ and checked on construction, so a scene that exists is a valid one. Errors are
 readers prefix the file name.
 
 Coordinates are normalised into [-1, 1]^3 (``scale`` maps them back to
-metres: metres = normalised * scale). Field shapes (DESIGN.md, "Scene"):
+metres: metres = normalised * scale + offset, the object's offset in
+``Dataset.object_offsets`` where the data records it; ``ssd_jax.data.transform``).
+Field shapes (DESIGN.md, "Scene"):
 
     points  (M, 3)  query points, on- and off-surface
     sdf     (M,)    signed distance, exactly 0 on on-surface points
@@ -163,6 +165,21 @@ class Scene:
         return dataclasses.replace(self, **changes)
 
 
+def _as_offsets(value) -> np.ndarray:
+    """(n, 3) float64 object offsets in metres, (0, 3) for none; refused unless finite and of that shape."""
+    try:
+        offsets = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise DataError(f"dataset: field 'object_offsets' is not numeric: {error}") from None
+    if offsets.size == 0:
+        return np.zeros((0, 3))
+    if offsets.ndim != 2 or offsets.shape[1] != 3:
+        raise DataError(f"dataset: field 'object_offsets' has shape {offsets.shape}, expected (n, 3)")
+    if not np.all(np.isfinite(offsets)):
+        raise DataError("dataset: field 'object_offsets' holds NaN/inf values")
+    return offsets
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Dataset:
     """An ordered, validated collection of scenes.
@@ -170,11 +187,15 @@ class Dataset:
     Keys (object_id, deform_id) are unique, every deformation id is used by a
     single object (VIRDO numbers deformations across objects), and each
     object has at most one nominal scene. ``object_names`` optionally names the
-    objects (index = object_id).
+    objects (index = object_id). ``object_offsets`` optionally records where
+    each object's normalised origin lies in metres, (n, 3) float64 (index =
+    object_id; metres = normalised * scale + offset, ``ssd_jax.data.transform``);
+    empty when the data does not record it.
     """
 
     scenes: tuple[Scene, ...]
     object_names: tuple[str, ...] = ()
+    object_offsets: np.ndarray = ()
 
     def __post_init__(self):
         scenes = tuple(self.scenes)
@@ -203,6 +224,12 @@ class Dataset:
             raise DataError(
                 f"dataset: {len(self.object_names)} object names for object ids "
                 f"{list(self.object_ids)}"
+            )
+        offsets = _as_offsets(self.object_offsets)
+        object.__setattr__(self, "object_offsets", offsets)
+        if len(offsets) and max(self.object_ids, default=-1) >= len(offsets):
+            raise DataError(
+                f"dataset: {len(offsets)} object offsets for object ids {list(self.object_ids)}"
             )
 
     def __len__(self) -> int:
@@ -240,9 +267,9 @@ class Dataset:
         )
 
     def select(self, keep: Callable[[Scene], bool]) -> "Dataset":
-        """The scenes for which ``keep`` is true, in order, with the same object names."""
-        return Dataset(tuple(s for s in self.scenes if keep(s)), self.object_names)
+        """The scenes for which ``keep`` is true, in order, with the same object names and offsets."""
+        return Dataset(tuple(s for s in self.scenes if keep(s)), self.object_names, self.object_offsets)
 
     def with_scenes(self, scenes: Iterable[Scene]) -> "Dataset":
-        """A dataset of other scenes with the same object names."""
-        return Dataset(tuple(scenes), self.object_names)
+        """A dataset of other scenes with the same object names and offsets."""
+        return Dataset(tuple(scenes), self.object_names, self.object_offsets)
