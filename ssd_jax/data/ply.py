@@ -1,14 +1,16 @@
 """The vertices of a PLY file (a point cloud or a mesh), its header checked against what the file holds.
 
     vertices = read_ply_vertices("observed.ply")     # (N, 3) float64: x, y, z of each vertex
+    columns = read_ply_vertices("scan.ply", ("x", "y", "z", "nx", "ny", "nz"))   # (N, 6): with normals
+    header = read_ply_header("scan.ply")              # its elements: a mesh has a non-empty 'face'
 
 Formats: ``ascii``, ``binary_little_endian`` and ``binary_big_endian`` 1.0,
 scalar and list properties. Refused with a ``DataError`` naming the file:
 
 - a header that is not PLY, longer than ``MAX_HEADER_BYTES``, or with a line
   this reader does not know;
-- no ``vertex`` element, or one without scalar ``x``, ``y``, ``z`` or with a
-  list property;
+- no ``vertex`` element, or one without scalar ``x``, ``y``, ``z`` (and the
+  other properties asked for) or with a list property;
 - element counts the file does not hold: in ascii one line per element, so
   the lines after the header must number the declared elements exactly; in
   binary the vertex records must fit in the bytes after the header, and the
@@ -141,7 +143,8 @@ def vertex_element(header: Header, path: Path) -> tuple[int, Element]:
     return position, vertex
 
 
-def _ascii_vertices(body: bytes, header: Header, position: int, vertex: Element, path: Path) -> np.ndarray:
+def _ascii_vertices(body: bytes, header: Header, position: int, vertex: Element, path: Path,
+                    properties: tuple[str, ...]) -> np.ndarray:
     declared = sum(e.count for e in header.elements)
     stripped = body.rstrip()
     held = stripped.count(b"\n") + 1 if stripped else 0
@@ -150,8 +153,8 @@ def _ascii_vertices(body: bytes, header: Header, position: int, vertex: Element,
         raise DataError(f"{path}: PLY header declares {counts} ({declared:,} lines), but the file holds "
                         f"{held:,} lines after its header")
     if vertex.count == 0:
-        return np.zeros((0, 3))
-    columns = [next(i for i, p in enumerate(vertex.properties) if p.name == c) for c in COORDINATES]
+        return np.zeros((0, len(properties)))
+    columns = [next(i for i, p in enumerate(vertex.properties) if p.name == c) for c in properties]
     skipped = sum(e.count for e in header.elements[:position])
     try:
         rows = np.loadtxt(io.BytesIO(stripped), dtype=np.float64, skiprows=skipped, max_rows=vertex.count,
@@ -194,7 +197,8 @@ def _block_bytes(body: memoryview, start: int, element: Element, order: str) -> 
     return element.count * element.min_record_bytes(), element.fixed_size
 
 
-def _binary_vertices(body: memoryview, header: Header, position: int, vertex: Element, path: Path) -> np.ndarray:
+def _binary_vertices(body: memoryview, header: Header, position: int, vertex: Element, path: Path,
+                     properties: tuple[str, ...]) -> np.ndarray:
     order = FORMATS[header.format]
     before = header.elements[:position]
     if not all(e.fixed_size for e in before):
@@ -216,19 +220,36 @@ def _binary_vertices(body: memoryview, header: Header, position: int, vertex: El
         amount = f"{end:,}" if exact else f"at least {end:,}"
         raise DataError(f"{path}: PLY header declares {counts} ({amount} bytes), but the file holds "
                         f"{len(body):,} bytes after its header")
-    return np.stack([records[c].astype(np.float64) for c in COORDINATES], axis=1).reshape(vertex.count, 3)
+    columns = [records[c].astype(np.float64) for c in properties]
+    return np.stack(columns, axis=1).reshape(vertex.count, len(properties))
 
 
-def read_ply_vertices(path: str | os.PathLike) -> np.ndarray:
-    """(N, 3) float64 x, y, z of every vertex of a PLY file; a DataError naming the file where its
-    header and content disagree (module docstring)."""
-    path = Path(path)
+def _read_bytes(path: Path, size: int = -1) -> bytes:
+    """The first ``size`` bytes of a file (all for -1); a DataError naming a missing file."""
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as stream:
+            return stream.read(size)
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
+
+
+def read_ply_header(path: str | os.PathLike) -> Header:
+    """The header of a PLY file, read from its first ``MAX_HEADER_BYTES`` only (module docstring)."""
+    path = Path(path)
+    return parse_header(_read_bytes(path, MAX_HEADER_BYTES + 2), path)
+
+
+def read_ply_vertices(path: str | os.PathLike, properties: tuple[str, ...] = COORDINATES) -> np.ndarray:
+    """(N, P) float64 vertex ``properties`` (default x, y, z) of every vertex of a PLY file; a DataError
+    naming the file where its header and content disagree or a property is missing (module docstring)."""
+    path = Path(path)
+    data = _read_bytes(path)
     header = parse_header(data, path)
     position, vertex = vertex_element(header, path)
+    missing = [name for name in properties if name not in {p.name for p in vertex.properties}]
+    if missing:
+        raise DataError(f"{path}: PLY vertices have no property {', '.join(repr(m) for m in missing)} "
+                        f"(they have {', '.join(p.name for p in vertex.properties)})")
     if header.format == "ascii":
-        return _ascii_vertices(data[header.body_start:], header, position, vertex, path)
-    return _binary_vertices(memoryview(data)[header.body_start:], header, position, vertex, path)
+        return _ascii_vertices(data[header.body_start:], header, position, vertex, path, properties)
+    return _binary_vertices(memoryview(data)[header.body_start:], header, position, vertex, path, properties)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ssd_jax.data import DataError
-from ssd_jax.data.ply import read_ply_vertices
+from ssd_jax.data.ply import read_ply_header, read_ply_vertices
 
 POINTS = np.array([[0.5, -0.25, 1.0], [-1.0, 0.0, 0.125], [0.0, 0.75, -0.5]])
 
@@ -109,3 +109,16 @@ def test_malformed_headers_are_refused(tmp_path, header, message):
     path = tmp_path / "bad.ply"
     path.write_text(header)
     assert_refused(path, re.escape(message))
+
+
+def test_named_vertex_properties_are_read_and_a_missing_one_is_refused(tmp_path):
+    path = binary_ply(tmp_path / "quality.ply", POINTS, faces=[[0, 1, 2]])
+    np.testing.assert_array_equal(read_ply_vertices(path, ("z", "quality")), np.column_stack([POINTS[:, 2],
+                                                                                             np.full(3, 7.0)]))
+    with pytest.raises(DataError, match=r"quality.ply: PLY vertices have no property 'nx', 'ny', 'nz'"):
+        read_ply_vertices(path, ("x", "y", "z", "nx", "ny", "nz"))
+
+
+def test_the_header_alone_is_read_from_the_start_of_the_file(tmp_path):
+    header = read_ply_header(ascii_ply(tmp_path / "mesh.ply", POINTS, faces=[[0, 1, 2]]))
+    assert [(e.name, e.count) for e in header.elements] == [("vertex", 3), ("face", 1)]
