@@ -49,7 +49,7 @@ from ssd_jax.data import Dataset, load
 from ssd_jax.io import write_text
 from ssd_jax.ssd import config as ssd_config
 from ssd_jax.ssd import train as ssd_train
-from ssd_jax.ssd.template import object_templates, stacked_rows
+from ssd_jax.ssd.template import object_templates
 from ssd_jax.virdo import config as virdo_config
 from ssd_jax.virdo import data as virdo_data
 from ssd_jax.virdo import model as virdo_model
@@ -114,9 +114,8 @@ def ssd_step_ms(dataset: Dataset, preset: str, mesh, repeats: int) -> tuple[floa
     pool = ssd_train.epoch_pool(dataset, config)
     _, num_steps = ssd_train.schedule(len(pool), config)
     state = training.put_replicated(ssd_train.fresh_state(config, dataset.num_objects, num_steps), mesh)
-    template_rows = stacked_rows(object_templates(dataset, config), dataset.num_objects)
-    batches = ssd_train.step_batches(dataset, ssd_train.trivial_contacts(dataset, config), template_rows, config,
-                                     pool, mesh)
+    batches = ssd_train.step_batches(dataset, ssd_train.trivial_contacts(dataset, config),
+                                     object_templates(dataset, config), config, pool, mesh)
     return median_step_ms(ssd_train.train_step(config, num_steps, mesh), state, batches, repeats), config.batch_size
 
 

@@ -165,8 +165,8 @@ def process_task(out: Path, data_path: str, run_dir: str, port: str, process_id:
     packed = []
     scene_rows = ssd_train.scene_rows
 
-    def recording(dataset, patches, config, rows=None):
-        arrays = scene_rows(dataset, patches, config, rows)
+    def recording(dataset, patches, config, rows=None, templates=None):
+        arrays = scene_rows(dataset, patches, config, rows, templates)
         packed.append({"rows": list(rows), "object_ids": arrays["object_id"].tolist()})
         return arrays
 

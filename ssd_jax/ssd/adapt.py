@@ -124,7 +124,7 @@ def adapt(model: TrainedModel, nominal_scene: Scene, deformed_scenes: Sequence[S
     patches = {**trained_patches, object_id: trivial_contacts(dataset, patch_rule)[object_id]}
     templates = {**model.extras["templates"], object_id: object_template(nominal_scene, model.config)}
     params = with_code_row(model.params, object_id, model.extras["trained_objects"])
-    batch = {"scenes": scene_arrays(dataset, patches, model.config),
+    batch = {"scenes": scene_arrays(dataset, patches, model.config, templates),
              "template": jax.device_put(stacked_rows(templates, params["alpha"].shape[0])),
              "index": jnp.arange(len(dataset), dtype=jnp.int32)}
     key = jax.random.PRNGKey(config.seed)

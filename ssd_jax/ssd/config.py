@@ -45,6 +45,7 @@ class SSDConfig:
     # --- loss (the paper, Sec. III-E and IV-B) ---
     lambda_shape: float = 5e6  # weight of L_vec + L_CD
     lambda_reg: float = 1e2  # weight of L_alpha + L_w
+    template_vec_weight: float = 0.0  # weight of L_tv (template vertices to their closest GT points) in the shape term
     # --- template (the paper, Sec. III-D; ``ssd_jax.ssd.template``) ---
     template: str = "cylinder"  # "cylinder" (the paper's, shared) or "envelope" (per object, of its nominal surface)
     template_vertices: int = 10_000  # approximate vertex count of each template
@@ -101,8 +102,8 @@ class SSDConfig:
             raise ValueError("SSDConfig: warmup_fraction must be in [0, 1) and final_lr_fraction in [0, 1]")
         if not isinstance(self.nominal_repeats, int) or self.nominal_repeats < 1:
             raise ValueError(f"SSDConfig.nominal_repeats must be a positive integer, got {self.nominal_repeats!r}")
-        if self.epochs < 0 or self.trivial_contact_points < 0:
-            raise ValueError("SSDConfig: epochs and trivial_contact_points must be >= 0")
+        if self.epochs < 0 or self.trivial_contact_points < 0 or self.template_vec_weight < 0:
+            raise ValueError("SSDConfig: epochs, trivial_contact_points and template_vec_weight must be >= 0")
         if not isinstance(self.od_frequency_bands, int) or self.od_frequency_bands < 0:
             raise ValueError(f"SSDConfig.od_frequency_bands must be an integer >= 0, got {self.od_frequency_bands!r}")
         if not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:

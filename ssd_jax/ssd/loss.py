@@ -1,12 +1,16 @@
 """The SSD objective (the paper, Sec. III-E), on one batch of scenes.
 
-    L = lambda_shape (L_vec + L_CD) + lambda_reg (L_alpha + L_w)
+    L = lambda_shape (L_vec + L_CD + w_tv L_tv) + lambda_reg (L_alpha + L_w)
 
   L_vec   mean over query points x (on- and off-surface) of
           ||x + OD(x) - p*||^2, p* the closest surface point (``closest``)
   L_CD    two-way Chamfer (``ssd_jax.chamfer.near_chamfer_distance``, the fast
           form of the training-size clouds) between the
           displaced template vertices (what gets rendered) and the GT surface
+  L_tv    (``template_vec_weight`` w_tv > 0 only; not in the paper) mean over the
+          drawn template vertices v of ||v + OD(v) - q(v)||^2, q(v) the scene's
+          surface point nearest v (``scenes["template_closest"]``): L_vec at the
+          points rendering queries
   L_alpha mean(alpha^2) over every object code
   L_w     mean(w^2) over OD's weights: its kernels and its conditioned
           parameters theta (the FiLM scales and shifts Psi produces)
@@ -91,6 +95,9 @@ def loss(params, config: SSDConfig, scenes: dict, templates: dict, key: jax.Arra
     theta_count = theta.shape[1] * theta.shape[2]
     l_w = (kernel_sq + jnp.sum(theta**2) / theta.shape[0]) / (kernel_count + theta_count)
     shape_term = l_vec + l_cd
+    if config.template_vec_weight > 0:
+        l_tv = jnp.mean(jnp.sum((moved_vertices - _rows(scenes["template_closest"], vertex_index)) ** 2, axis=-1))
+        shape_term = shape_term + config.template_vec_weight * l_tv
     reg_term = l_alpha + l_w
     total = config.lambda_shape * shape_term + config.lambda_reg * reg_term
     stats = {
@@ -100,5 +107,6 @@ def loss(params, config: SSDConfig, scenes: dict, templates: dict, key: jax.Arra
         "loss/w": l_w,
         "loss/shape": shape_term,
         "loss/reg": reg_term,
+        **({"loss/tv": l_tv} if config.template_vec_weight > 0 else {}),
     }
     return total, stats

@@ -48,9 +48,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import trimesh
+from scipy.spatial import cKDTree
 
 from ssd_jax import retrieval, training
-from ssd_jax.data import DataError, Dataset
+from ssd_jax.data import DataError, Dataset, Scene
 from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.data.checked_npz import OBJECT_ID_NAME, REAL, ArraySpec, read_arrays
 from ssd_jax.data.packing import pad_contacts, pad_rows
@@ -63,7 +64,7 @@ from ssd_jax.ssd import model
 from ssd_jax.ssd.config import SSDConfig, from_dict
 from ssd_jax.ssd.reconstruct import contact_points
 from ssd_jax.ssd.template import (TEMPLATES_FILE, cylinder_template, load_templates, object_templates,
-                                  save_templates, stacked_rows)
+                                  pad_vertices, save_templates, stacked_rows)
 
 TRIVIAL_CONTACTS_FILE = "trivial_contacts.npz"
 DEFAULT_TRIVIAL_PATCH = 16  # nominal patch size when the training set has no deformed scene
@@ -127,16 +128,33 @@ def trivial_contacts(dataset: Dataset, config: SSDConfig) -> dict[int, np.ndarra
     return patches
 
 
+def template_closest(scene: Scene, template: trimesh.Trimesh, width: int) -> np.ndarray:
+    """(width, 3) float32: the nearest of the scene's surface points to each vertex of its template,
+    the rows past the template's vertices repeating the first (never drawn)."""
+    _, nearest = cKDTree(scene.surface).query(np.asarray(template.vertices, np.float64))
+    return pad_vertices(scene.surface[nearest].astype(np.float32), width)
+
+
 def scene_rows(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig,
-               rows: range | None = None) -> dict:
+               rows: range | None = None, templates: dict[int, trimesh.Trimesh] | None = None) -> dict:
     """The training arrays of the scenes ``rows`` (None: all), numpy, with a leading scene axis,
-    padded to the sizes of the whole dataset (so every process's rows have the same shapes)."""
+    padded to the sizes of the whole dataset (so every process's rows have the same shapes).
+
+    With ``config.template_vec_weight`` > 0 they also hold ``template_closest`` (S, V, 3), each
+    scene's ``template_closest`` of its object's template (``templates``, required then)."""
     scenes = dataset.scenes
     chosen = scenes if rows is None else [scenes[k] for k in rows]
     contacts = [contact_points(s, patches, config.max_contact_points) for s in chosen]
     contact_size = max(len(contact_points(s, patches, config.max_contact_points)) for s in scenes)
     contact, contact_mask = pad_contacts(contacts, size=contact_size)
-    return {
+    closest_rows = {}
+    if config.template_vec_weight > 0:
+        if templates is None:
+            raise ValueError("scene_rows: template_vec_weight > 0 needs the templates")
+        width = max(len(templates[s.object_id].vertices) for s in scenes)
+        closest_rows["template_closest"] = np.stack([template_closest(s, templates[s.object_id], width)
+                                                     for s in chosen])
+    return {**closest_rows,
         "object_id": np.array([s.object_id for s in chosen], np.int32),
         "points": pad_rows([s.points for s in chosen], max(len(s.points) for s in scenes)),
         "closest": pad_rows([s.closest for s in chosen], max(len(s.closest) for s in scenes)),
@@ -149,9 +167,11 @@ def scene_rows(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConf
     }
 
 
-def scene_arrays(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig) -> dict:
-    """Every scene's training arrays, padded to common sizes, as device arrays with a leading scene axis."""
-    return jax.device_put(scene_rows(dataset, patches, config))
+def scene_arrays(dataset: Dataset, patches: dict[int, np.ndarray], config: SSDConfig,
+                 templates: dict[int, trimesh.Trimesh] | None = None) -> dict:
+    """Every scene's training arrays (``scene_rows``), padded to common sizes, as device arrays with a
+    leading scene axis."""
+    return jax.device_put(scene_rows(dataset, patches, config, templates=templates))
 
 
 def learning_rate(peak: float, config: SSDConfig, num_steps: int):
@@ -337,7 +357,7 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
         print("SSD parameters: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()), flush=True)
     step_fn = train_step(config, num_steps, mesh)
     state = training.put_replicated(state, mesh)
-    batches = step_batches(dataset, patches, stacked_rows(templates, num_objects), config, pool, mesh, progress)
+    batches = step_batches(dataset, patches, templates, config, pool, mesh, progress)
     memory = scene_records(dataset, patches, config)
     if training.is_primary_process():
         save_trivial_contacts(patches, run_dir)
@@ -357,16 +377,16 @@ def _train_locked(dataset: Dataset, run_dir: Path, config: SSDConfig, fresh: boo
     )
 
 
-def step_batches(dataset: Dataset, patches: dict[int, np.ndarray], template_rows: dict[str, np.ndarray],
+def step_batches(dataset: Dataset, patches: dict[int, np.ndarray], templates: dict[int, trimesh.Trimesh],
                  config: SSDConfig, pool: np.ndarray, mesh: jax.sharding.Mesh | None,
                  progress: bool = False) -> Callable[[int], dict]:
     """The step -> batch function training runs (``batch_loss``'s batch): one device holds every
     scene and each step's indices; on a mesh, each device holds its process's range of scenes, the
     template is replicated and each step's indices are split over the devices (``progress``: say
-    which range a process holds, where there are several). ``template_rows``: the object codes'
-    templates (``template.stacked_rows``)."""
+    which range a process holds, where there are several). ``templates``: each object's."""
+    template_rows = stacked_rows(templates, dataset.num_objects)
     if mesh is None:
-        data = scene_arrays(dataset, patches, config)
+        data = scene_arrays(dataset, patches, config, templates)
         template = jax.device_put(template_rows)
 
         def batches(step: int) -> dict:
@@ -379,7 +399,7 @@ def step_batches(dataset: Dataset, patches: dict[int, np.ndarray], template_rows
     pools = [pool[(pool >= r.start) & (pool < r.stop)] for r in ranges]
     longest = max(len(r) for r in ranges)
     mine = {name: np.concatenate([array, np.zeros((longest - len(array), *array.shape[1:]), array.dtype)])
-            for name, array in scene_rows(dataset, patches, config, ranges[me]).items()}
+            for name, array in scene_rows(dataset, patches, config, ranges[me], templates).items()}
     if progress and processes > 1:
         print(f"process {me} of {processes}: scenes {ranges[me].start} to {ranges[me].stop - 1} "
               f"({len(ranges[me])} of {len(dataset)}) on {len(jax.local_devices())} device(s)", flush=True)

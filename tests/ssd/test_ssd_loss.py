@@ -26,7 +26,17 @@ from ssd_jax.ssd import model
 
 
 def test_every_term_matches_its_closed_form():
-    config = dataclasses.replace(ssd_config.preset("smoke"), lambda_shape=3.0, lambda_reg=7.0)
+    check_closed_form(dataclasses.replace(ssd_config.preset("smoke"), lambda_shape=3.0, lambda_reg=7.0))
+
+
+def test_the_template_vertex_term_matches_its_closed_form():
+    check_closed_form(dataclasses.replace(ssd_config.preset("smoke"), lambda_shape=3.0, lambda_reg=7.0,
+                                          template_vec_weight=0.5))
+
+
+def check_closed_form(config):
+    """The loss of the module docstring's case under ``config``, term by term; L_tv (w_tv > 0) is
+    mean_scenes ||v_o + d - q||^2 with q the scene's given closest point of its one template vertex."""
     params = model.init(jax.random.PRNGKey(1), config, num_objects=2)
     d = np.array([0.1, -0.2, 0.05], np.float32)
     b = np.linspace(-0.3, 0.4, model.theta_size(config)).astype(np.float32)
@@ -51,6 +61,9 @@ def test_every_term_matches_its_closed_form():
         "contact_mask": np.array([[True, True, False, False]] * 2),
         "force": np.array([[1.0, 2.0, 0.0], [0.0, -1.0, 3.0]], np.float32),
     }
+    q = np.array([[0.45, 0.1, 0.25], [-0.2, 0.5, 0.0]], np.float32)  # each scene's closest point of v[o]
+    if config.template_vec_weight > 0:
+        scenes["template_closest"] = np.concatenate([q[:, None], np.full((2, 1, 3), 9.0, np.float32)], 1)
     total, stats = ssd_loss.loss(params, config, scenes, templates, jax.random.PRNGKey(0))
 
     l_vec = np.mean(np.sum((x + d - p_star) ** 2, axis=1))
@@ -63,4 +76,10 @@ def test_every_term_matches_its_closed_form():
     assert float(stats["loss/cd"]) == pytest.approx(l_cd, rel=1e-5)
     assert float(stats["loss/alpha"]) == pytest.approx(l_alpha, rel=1e-5)
     assert float(stats["loss/w"]) == pytest.approx(l_w, rel=1e-5)
-    assert float(total) == pytest.approx(3.0 * (l_vec + l_cd) + 7.0 * (l_alpha + l_w), rel=1e-5)
+    l_tv = np.mean(np.sum((v + d - q) ** 2, axis=1)) if config.template_vec_weight > 0 else 0.0
+    if config.template_vec_weight > 0:
+        assert float(stats["loss/tv"]) == pytest.approx(l_tv, rel=1e-5)
+    else:
+        assert "loss/tv" not in stats
+    shape = l_vec + l_cd + config.template_vec_weight * l_tv
+    assert float(total) == pytest.approx(3.0 * shape + 7.0 * (l_alpha + l_w), rel=1e-5)

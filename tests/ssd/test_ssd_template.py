@@ -7,13 +7,14 @@ import pytest
 from ssd_jax import ssd
 from ssd_jax.data import DataError
 from ssd_jax.ssd import config as ssd_config
+from ssd_jax.ssd import train as ssd_train
 from ssd_jax.ssd.adapt import AdaptConfig
 from ssd_jax.ssd.template import (TEMPLATES_FILE, envelope_template, load_templates, save_templates,
                                   stacked_rows)
 from tests.helpers import make_dataset, make_sphere_scene, sphere_points
 
-# the smoke preset with envelopes: the analytic spheres' 128 surface points leave gaps of ~0.16
-ENVELOPE_SMOKE = ssd_config.preset("smoke", template="envelope", template_offset=0.25)
+# the smoke preset with envelopes (the analytic spheres' 128 surface points leave gaps of ~0.16) and L_tv
+ENVELOPE_SMOKE = ssd_config.preset("smoke", template="envelope", template_offset=0.25, template_vec_weight=1.0)
 
 
 def test_the_envelope_of_a_sphere_cloud_is_the_offset_sphere():
@@ -94,6 +95,15 @@ def test_a_run_with_envelopes_renders_each_object_on_its_own_template(tmp_path):
     assert np.linalg.norm(new_template.vertices, axis=1).mean() > sizes[2]
     mesh = ssd.render(adapted, 5, None, np.zeros(3))
     assert mesh.is_watertight and len(mesh.faces) == len(new_template.faces)
+
+
+def test_template_closest_is_the_nearest_surface_point_by_brute_force():
+    scene = make_sphere_scene(1, 0, np.array([1.0, 0.0, 0.0]), np.random.default_rng(0))
+    template = envelope_template(scene.surface, 0.25, 200)
+    closest = ssd_train.template_closest(scene, template, len(template.vertices) + 3)
+    distances = np.linalg.norm(template.vertices[:, None] - scene.surface[None], axis=-1)
+    np.testing.assert_allclose(closest[: len(template.vertices)], scene.surface[np.argmin(distances, axis=1)])
+    np.testing.assert_array_equal(closest[len(template.vertices):], np.repeat(closest[:1], 3, 0))
 
 
 def test_a_run_with_envelopes_without_its_templates_file_is_refused(tmp_path):
