@@ -88,6 +88,7 @@ def run(args: argparse.Namespace) -> dict:
     name = args.name or (",".join(f"{k}={v}" for k, v in overrides.items()) or "preset")
     out_dir = Path(args.out) / args.split
     ssd = methods.get("ssd")
+    run_provenance = provenance.provenance(("experiments.tune", methods.REGISTRY["ssd"]))  # the code that trains
     started = time.perf_counter()
     model = ssd.fit(carved.train, out_dir / "runs" / name.replace("/", "_"), preset=config,
                     fresh=settings.fresh, progress=settings.progress, **common.device_options(settings))
@@ -110,6 +111,7 @@ def run(args: argparse.Namespace) -> dict:
         "num_train_scenes": len(carved.train), "num_validation_scenes": len(carved.test),
         "train_seconds": model.train_seconds, "epochs": model.epochs, "fit_wall_seconds": wall,
         "eval_points": settings.preset.eval_points,
+        "provenance": run_provenance,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     with (out_dir / ABLATION_FILE).open("a") as log:
