@@ -5,10 +5,10 @@
                                       [--coordinator-address HOST:PORT --num-processes N --process-id I
                                        --initialization-timeout S]
     python -m ssd_jax [--debug] render --run RUN --object I --force FX,FY,FZ [--contact FILE] --out mesh.ply
-                                       [--overwrite]
+                                       [--overwrite] [--units normalised|metric]
     python -m ssd_jax [--debug] evaluate --run RUN [--points N]
     python -m ssd_jax [--debug] estimate --run RUN --object I --force FX FY FZ --points observed.ply
-                                         --out mesh.ply [--overwrite]
+                                         --out mesh.ply [--overwrite] [--units normalised|metric]
     python -m ssd_jax [--debug] view --run RUN [--data PATH] [--compare RUN ...] [--host 127.0.0.1] [--port P]
                                      [--save-dir DIR]
     python -m ssd_jax [--debug] track --run RUN --object K --sequence FILE --out meshes/ [--overwrite]
@@ -33,8 +33,18 @@ force or the contact leaves the object's training range or the shape
 reaches far past the frame, and writes ``--out`` (atomically) only for a
 shape whose every vertex is finite: on a refusal an existing file is left as
 it was. ``--contact`` is a ``.npy`` (C, 3) array or a text file of C rows
-"x y z" in the normalised frame; without it the object's nominal contact is
+"x y z" in ``--units`` (below); without it the object's nominal contact is
 used.
+
+``render`` and ``estimate`` take and give lengths in ``--units``:
+``normalised`` (the default) is the data's frame [-1, 1]^3; ``metric`` is
+metres in the object's frame, mapped by the transform the run's data records
+of the object (``ssd_jax.data.transform``: its scenes' scale and its offset,
+which ``python -m ssd_jax.data import`` records; data without offsets, the
+simulator's, give metres about the object's normalisation centre, with a
+warning). The contact and the observed points are mapped into the
+normalised frame before they are checked against it, and the mesh or points
+written are mapped back. Forces are newtons in either.
 
 ``render`` and ``estimate`` refuse an ``--out`` inside the run folder or
 naming one of the command's inputs (the run's data, ``--points``,
@@ -76,6 +86,7 @@ from ssd_jax.console import USER_ERRORS, bounded_int, one_line, one_line_output
 from ssd_jax.io import export_mesh, read_json, write_json, written_by_export_mesh
 from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.data.ply import read_ply_vertices
+from ssd_jax.data.transform import IDENTITY, ObjectTransform, object_transform
 
 CLI_FILE = run_folder.RECORD_FILE
 METRICS_FILE = "metrics.json"
@@ -88,6 +99,9 @@ MAX_OBSERVED_FILE_BYTES = 256 * 2**20  # an observed cloud larger than this is r
 OBSERVED_WARNED_REACH = 0.1  # normalised units past the frame beyond which observed points are warned about
 OBSERVED_REFUSED_REACH = 1.0  # ... and refused: a cloud in other units than the data's normalised frame
 SHAPE_REACH_WARNING = 0.1  # a rendered shape reaching this far past the frame [-1, 1]^3 is warned about
+UNITS = ("normalised", "metric")  # --units of render and estimate
+UNITS_HELP = ("lengths in and out: normalised (the data's frame [-1, 1]^3) or metric (metres in the object's frame, "
+              "by the transform the run's data records)")
 
 
 def refuse(message: str) -> None:
@@ -157,8 +171,9 @@ def _read_contact_array(path: Path) -> np.ndarray:
         refuse(f"--contact {path}: not a .npy array or a text file of rows 'x y z' ({error})")
 
 
-def _load_contact(path: Path) -> np.ndarray:
-    """(C, 3) float32 contact points of a file, refused unless finite, real and inside [-1, 1]^3."""
+def _load_contact(path: Path, transform: ObjectTransform) -> np.ndarray:
+    """(C, 3) float32 contact points of a file in the normalised frame (mapped from the command's units by
+    ``transform``), refused unless finite, real and inside [-1, 1]^3."""
     raw = _read_contact_array(path)
     if raw.dtype.kind not in "fiu":
         refuse(f"{path}: contact points must be real numbers, got dtype {raw.dtype}")
@@ -170,10 +185,40 @@ def _load_contact(path: Path) -> np.ndarray:
         contact = raw.astype(np.float32)
     if not np.all(np.isfinite(contact)):
         refuse(f"{path}: contact points hold NaN/inf values (or values beyond float32)")
+    contact = transform.to_normalised(contact).astype(np.float32)
     if methods.outside_frame(contact) > 0:
         refuse(f"{path}: contact points reach |coordinate| {float(np.max(np.abs(contact))):.4g}, outside the "
-               f"data's normalised frame [-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3")
+               f"data's normalised frame [-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3"
+               + _mapped_note(transform))
     return contact
+
+
+def _mapped_note(transform: ObjectTransform) -> str:
+    """What a message about points in the normalised frame adds where they were given in metres."""
+    return "" if transform == IDENTITY else " (given in metres, mapped by the data's transform of the object)"
+
+
+def _units_transform(units: str, recorded: dict, object_id: int) -> ObjectTransform:
+    """The map between ``--units`` and the normalised frame of ``object_id``: the identity for
+    ``normalised``; for ``metric``, the transform the run's data records (warned about where the data
+    records no offsets)."""
+    if units == "normalised":
+        return IDENTITY
+    dataset, data_path = _dataset(recorded["data"])
+    if not len(dataset.object_offsets):
+        warn(f"{data_path} records no object offsets (not imported by python -m ssd_jax.data import): metres are "
+             f"about object {object_id}'s normalisation centre")
+    return object_transform(dataset, object_id)
+
+
+def _in_units(shape, transform: ObjectTransform):
+    """A rendered or estimated shape (a mesh or ``methods.SurfacePoints``) as a trimesh object in the
+    command's units."""
+    import trimesh
+
+    if isinstance(shape, methods.SurfacePoints):
+        return trimesh.PointCloud(transform.to_metres(shape.points))
+    return trimesh.Trimesh(transform.to_metres(shape.vertices), shape.faces, process=False)
 
 
 def _dataset(data: str | None):
@@ -331,7 +376,8 @@ def command_render(args: argparse.Namespace) -> None:
     if args.contact is not None:
         inputs["--contact"] = Path(args.contact)
     _check_out(out, args.overwrite, run_dir, inputs)
-    contact = None if args.contact is None else _load_contact(Path(args.contact))
+    transform = _units_transform(args.units, recorded, args.object)
+    contact = None if args.contact is None else _load_contact(Path(args.contact), transform)
     _check_query(_training_range(recorded, run_dir), run_dir, args.object, contact, args.force)
     method = methods.get(recorded["method"])
     model = _naming_invalid_json(run_dir, lambda: method.load(run_dir))
@@ -347,15 +393,12 @@ def command_render(args: argparse.Namespace) -> None:
     if reach > SHAPE_REACH_WARNING:
         warn(f"the shape reaches |coordinate| {methods.FRAME_HALF_WIDTH + reach:.4g}, far outside the data's "
              f"frame [-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3")
+    path = export_mesh(_in_units(shape, transform), out)
     if isinstance(shape, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
-        import trimesh
-
-        path = export_mesh(trimesh.PointCloud(shape.points), out)
-        print(f"{path}: {len(shape.points)} surface points (a point cloud), in {milliseconds:.1f} ms")
+        print(f"{path}: {len(shape.points)} surface points (a point cloud), {args.units}, in {milliseconds:.1f} ms")
         return
-    path = export_mesh(shape, out)
     print(f"{path}: {len(shape.vertices)} vertices, {len(shape.faces)} faces, watertight "
-          f"{shape.is_watertight}, rendered in {milliseconds:.1f} ms")
+          f"{shape.is_watertight}, {args.units}, rendered in {milliseconds:.1f} ms")
 
 
 def _read_observed(path: Path) -> np.ndarray:
@@ -373,8 +416,9 @@ def _read_observed(path: Path) -> np.ndarray:
         refuse(f"--points {path}: not a .ply point cloud, a .npy array or a text file of rows 'x y z' ({error})")
 
 
-def _load_observed(path: Path) -> np.ndarray:
-    """(N, 3) float32 observed points of a file, refused unless a non-empty, real, finite (N, 3) cloud."""
+def _load_observed(path: Path, transform: ObjectTransform) -> np.ndarray:
+    """(N, 3) float32 observed points of a file in the normalised frame (mapped from the command's units by
+    ``transform``), refused unless a non-empty, real, finite (N, 3) cloud near the frame."""
     raw = _read_observed(path)
     if raw.dtype.kind not in "fiu":
         refuse(f"{path}: observed points must be real numbers, got dtype {raw.dtype}")
@@ -385,16 +429,18 @@ def _load_observed(path: Path) -> np.ndarray:
     bad = int(np.sum(~np.all(np.isfinite(observed), axis=1)))
     if bad:
         refuse(f"{path}: {bad} of {len(observed)} observed points have a NaN/inf coordinate")
+    observed = transform.to_normalised(observed).astype(np.float32)
     reach = methods.outside_frame(observed)
     frame = f"[-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3"
     if reach > OBSERVED_REFUSED_REACH:
         refuse(f"{path}: observed points reach {reach:.4g} past the data's normalised frame {frame} (largest "
-               f"|coordinate| {float(np.max(np.abs(observed))):.4g}); give them in the normalised frame, not in "
-               "metres or millimetres")
+               f"|coordinate| {float(np.max(np.abs(observed))):.4g}){_mapped_note(transform)}; give them "
+               + ("in the normalised frame, not in metres or millimetres (metres: --units metric)"
+                  if transform == IDENTITY else "in metres, in the object's frame"))
     if reach > OBSERVED_WARNED_REACH:
         far = int(np.sum(np.max(np.abs(observed), axis=1) > methods.FRAME_HALF_WIDTH + OBSERVED_WARNED_REACH))
         warn(f"{path}: {far} of {len(observed)} observed points lie more than {OBSERVED_WARNED_REACH:g} outside "
-             f"the data's normalised frame {frame} (up to {reach:.3g} past it)")
+             f"the data's normalised frame {frame} (up to {reach:.3g} past it){_mapped_note(transform)}")
     return observed
 
 
@@ -403,7 +449,8 @@ def command_estimate(args: argparse.Namespace) -> None:
     run_dir, out, force = Path(args.run), Path(args.out), args.force
     recorded = run_folder.read_record(run_dir)
     _check_out(out, args.overwrite, run_dir, {"the run's data": Path(recorded["data"]), "--points": Path(args.points)})
-    observed = _load_observed(Path(args.points))
+    transform = _units_transform(args.units, recorded, args.object)
+    observed = _load_observed(Path(args.points), transform)
     _check_query(_training_range(recorded, run_dir), run_dir, args.object, None, force)
     method = methods.get(recorded["method"])
     strategies = getattr(method, "ESTIMATE_STRATEGIES", {})
@@ -418,16 +465,13 @@ def command_estimate(args: argparse.Namespace) -> None:
     seconds = time.perf_counter() - start
     if isinstance(shape, methods.ReconstructionFailure):
         refuse(f"no estimate for object {args.object}: {shape.reason}; {_kept_or_not(out)}")
+    path = export_mesh(_in_units(shape, transform), out)
     if isinstance(shape, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
-        import trimesh
-
-        path = export_mesh(trimesh.PointCloud(shape.points), out)
-        print(f"{path}: {len(shape.points)} surface points (a point cloud) from {len(observed)} observed points, "
-              f"in {seconds:.2f} s")
+        print(f"{path}: {len(shape.points)} surface points (a point cloud), {args.units}, from {len(observed)} "
+              f"observed points, in {seconds:.2f} s")
         return
-    path = export_mesh(shape, out)
     print(f"{path}: {len(shape.vertices)} vertices, {len(shape.faces)} faces, watertight {shape.is_watertight}, "
-          f"estimated from {len(observed)} observed points in {seconds:.2f} s (first call compiles)")
+          f"{args.units}, estimated from {len(observed)} observed points in {seconds:.2f} s (first call compiles)")
 
 
 def _check_fingerprint(recorded: dict, fingerprint: str, data_path: str, run_dir: Path) -> None:
@@ -521,6 +565,7 @@ def main(argv: list[str] | None = None) -> None:
     render.add_argument("--contact", help=".npy or text file of (C, 3) contact points")
     render.add_argument("--out", required=True, help="output .ply")
     render.add_argument("--overwrite", action="store_true", help="replace an --out that ssd_jax did not write")
+    render.add_argument("--units", choices=UNITS, default="normalised", help=UNITS_HELP)
     render.set_defaults(handler=command_render)
 
     evaluate = commands.add_parser("evaluate", help="score a run on its split's test scenes")
@@ -537,6 +582,7 @@ def main(argv: list[str] | None = None) -> None:
     estimate.add_argument("--points", required=True, help=".ply, .npy or text file of (N, 3) observed points")
     estimate.add_argument("--out", required=True, help="output .ply")
     estimate.add_argument("--overwrite", action="store_true", help="replace an --out that ssd_jax did not write")
+    estimate.add_argument("--units", choices=UNITS, default="normalised", help=UNITS_HELP)
     estimate.add_argument("--strategy", default=None,
                           help="a named estimate strategy of the run's method (SSD: anchored, template; default: "
                                "the method's first)")
