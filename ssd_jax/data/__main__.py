@@ -45,7 +45,11 @@ def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
     exporting = commands.add_parser("export", help="a dataset into a folder of scene records")
     exporting.add_argument("data", type=Path, help="the dataset (.npz or VIRDO pickle)")
     exporting.add_argument("folder", type=Path, help="a new or empty folder")
-    return parser.parse_args(argv)
+    arguments = parser.parse_args(argv)
+    if arguments.command == "import" and arguments.out.suffix != ".npz":
+        parser.error(f"--out {arguments.out}: the dataset is written as .npz, the format that records each "
+                     "object's transform to metres")
+    return arguments
 
 
 def run(arguments: argparse.Namespace) -> None:

@@ -247,3 +247,9 @@ def test_a_bad_folder_is_refused_in_one_line_naming_the_file_and_field_and_write
     assert message.startswith("error: ") and "\n" not in message
     assert expected in message, message
     assert digests(out.parent) == before
+
+
+def test_import_writes_only_npz_which_records_the_transform(beam_folder, tmp_path, capsys):
+    with pytest.raises(SystemExit) as refusal:
+        data_cli.main(["import", str(beam_folder), "--out", str(tmp_path / "data.pickle")])
+    assert refusal.value.code == 2 and "written as .npz" in capsys.readouterr().err
