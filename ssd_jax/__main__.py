@@ -11,6 +11,7 @@
                                          --out mesh.ply [--overwrite] [--units normalised|metric]
     python -m ssd_jax [--debug] view --run RUN [--data PATH] [--compare RUN ...] [--host 127.0.0.1] [--port P]
                                      [--save-dir DIR]
+    python -m ssd_jax [--debug] view --run RUN --sequence FILE [--host 127.0.0.1] [--port P]
     python -m ssd_jax [--debug] track --run RUN --object K --sequence FILE --out meshes/ [--overwrite]
 
 A force is three numbers in any float notation, comma- or space-separated

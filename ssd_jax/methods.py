@@ -1,8 +1,8 @@
 """The method contract and the registry: what every reconstruction method gives the harness.
 
 A method is one package under ``ssd_jax/`` (``config``, ``model``, ``loss``,
-``train``, ``reconstruct`` modules) registered below by name. The package
-exports
+``train``, ``reconstruct`` modules, and optionally ``track``) registered below
+by name. The package exports
 
     PRESETS: tuple[str, ...]                    training budgets it knows ("paper", "cpu", "smoke")
     fit(train: Dataset, out_dir, preset="cpu", seed=0, fresh=False, progress=True, devices=None)
@@ -28,11 +28,22 @@ exports
                                                 optional: a new object's code fitted with the
                                                 networks frozen (SSD, VIRDO)
 
+and its optional ``track`` module (``ssd_jax.<method>.track``, named in
+``ssd_jax.track.TRACKERS``) exports what ``ssd_jax.track.Tracker`` follows a
+stream of frames with, each frame answered from the previous one:
+
+    TrackConfig                                 its settings (a frozen dataclass with a robust ``loss``)
+    initial_state(model, object_id, config) -> state     ValueError for an object it cannot track
+    step(model, state, force, observed) -> (mesh | SurfacePoints | ReconstructionFailure, next state)
+                                                one checked frame: force (3,), observed points (N, 3)
+    tuning_grid() -> dict[str, TrackConfig]     the settings experiments.tracking chooses among
+
 A scene the method cannot reconstruct yields a ``ReconstructionFailure``
 with the reason, so that the harness counts it instead of dropping it; a
 mesh or point set with a non-finite coordinate is such a failure
 (``finite_or_failure``), never a result. Adding a method is one package and
-one line in ``REGISTRY``.
+one line in ``REGISTRY`` (and, to track it, a ``track`` module and one line in
+``ssd_jax.track.TRACKERS``).
 
 What a trained method can be asked (for the command line, which records it
 with the run, and for the experiments' refusals):

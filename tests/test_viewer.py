@@ -215,7 +215,7 @@ def test_save_writes_the_shown_mesh_in_the_save_folder_only(viewer, runs):
     path = save_dir / "shown.ply"
     saved = trimesh.load(path, process=False)
     np.testing.assert_allclose(saved.vertices, viewer.mesh.vertices, atol=1e-6)
-    np.testing.assert_array_equal(saved.faces, viewer.renderer.template.faces)
+    np.testing.assert_array_equal(saved.faces, viewer.renderer.template(viewer.state.object_id).faces)
     after = checksums(root)
     assert after.pop("views/shown.ply") and after == before  # one new file, nothing else changed
 

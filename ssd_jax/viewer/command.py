@@ -1,5 +1,11 @@
 """``python -m ssd_jax view``: checks the address and save folder, reads the session, serves the viewer until Ctrl-C.
 
+With ``--sequence FILE`` (a tracking sequence, ``ssd_jax.data.sequence``)
+the page plays that sequence instead (``player``): the run tracks the
+sequence's object frame by frame, and the page shows each frame's observed
+points, tracked mesh and ground truth. ``--data``, ``--compare`` and
+``--save-dir`` belong to the force sliders' page and are refused with it.
+
 The page listens on 127.0.0.1 unless ``--host`` names another interface;
 then a warning on stderr says who can reach it (there is no
 authentication). Save PLY writes only into ``--save-dir`` (default: a
@@ -8,11 +14,11 @@ authentication). Save PLY writes only into ``--save-dir`` (default: a
 Every refusal is one line, ``error: ...`` (a ``SystemExit``), and creates
 nothing: a port outside 0-65535, an address that cannot be listened on
 (not this machine's, an unknown host name, a port in use or reserved), a
-save folder that is a file, a missing or unreadable run, dataset or
-comparison run, viser not installed. The page needs no display on the
-server: open the printed address in any browser (through
-``ssh -L PORT:localhost:PORT`` from afar). The session and viser are
-imported only when the command runs.
+save folder that is a file, a missing or unreadable run, dataset,
+comparison run or sequence, a sequence of an object the run has no code
+for, viser not installed. The page needs no display on the server: open
+the printed address in any browser (through ``ssh -L PORT:localhost:PORT``
+from afar). The session and viser are imported only when the command runs.
 """
 
 from __future__ import annotations
@@ -45,6 +51,19 @@ def add_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="port of the page (0: any free port)")
     parser.add_argument("--save-dir", help=f"the only folder Save PLY writes into (default: "
                                            f"'{SAVE_FOLDER_NAME}' beside the run)")
+    parser.add_argument("--sequence", metavar="FILE",
+                        help="a tracking sequence .npz: play it (the observed points, the run's tracked mesh and "
+                             "the ground truth of each frame) instead of the force sliders")
+
+
+def sequence_refusal(args: argparse.Namespace) -> str | None:
+    """The refusal of the force sliders' options (``--data``, ``--compare``, ``--save-dir``) given with
+    ``--sequence``, or None."""
+    given = [option for option, value in (("--data", args.data), ("--compare", args.compare),
+                                          ("--save-dir", getattr(args, "save_dir", None))) if value]
+    if not given:
+        return None
+    return f"{', '.join(given)}: not used with --sequence (it plays the sequence's own frames); leave it out"
 
 
 def port_number_refusal(port: int) -> str | None:
@@ -98,16 +117,17 @@ def is_loopback(host: str) -> bool:
     return all(ipaddress.ip_address(info[4][0].split("%")[0]).is_loopback for info in infos)
 
 
-def exposure_warning(host: str, port: int, save_dir: Path) -> str | None:
+def exposure_warning(host: str, port: int, save_dir: Path | None) -> str | None:
     """The warning for a page reachable from other machines (None on loopback): who can reach it, and
-    that whoever does can drive it and save files, with no authentication."""
+    that whoever does can drive it and save files into ``save_dir`` (None: a page that saves nothing),
+    with no authentication."""
     if is_loopback(host):
         return None
     where = "every interface of this machine" if host in WILDCARD_HOSTS else host
+    can = "drive it" if save_dir is None else f"drive it and save PLY files into {save_dir}"
     return (f"warning: --host {host}: the viewer listens on {where}, port {port}, with no authentication: "
-            f"anyone who can reach it over the network can open the page, drive it and save PLY files into "
-            f"{save_dir}; leave --host out (127.0.0.1) and use ssh -L {port}:localhost:{port} unless "
-            "everyone on that network is trusted")
+            f"anyone who can reach it over the network can open the page, {can}; leave --host out "
+            f"(127.0.0.1) and use ssh -L {port}:localhost:{port} unless everyone on that network is trusted")
 
 
 def default_save_dir(run: str | Path) -> Path:
@@ -123,34 +143,44 @@ def address(host: str, port: int) -> str:
 
 
 def command_view(args: argparse.Namespace) -> None:
-    """Serves ``args.run`` (with ``args.data``, ``args.compare``) on ``args.host``:``args.port`` until Ctrl-C,
-    saving PLY files only into ``args.save_dir``."""
+    """Serves ``args.run`` (with ``args.data``, ``args.compare``; or playing ``args.sequence``) on
+    ``args.host``:``args.port`` until Ctrl-C, saving PLY files only into ``args.save_dir``."""
     try:
         from ssd_jax.viewer.app import serve
+        from ssd_jax.viewer.player import serve_sequence
     except ModuleNotFoundError as error:
         if (error.name or "").split(".")[0] != "viser":
             raise
         raise SystemExit(f"error: the viewer needs viser, which is not installed; {INSTALL_HINT}") from None
+    from ssd_jax.viewer.playback import load_sequence_session
     from ssd_jax.viewer.session import ViewError, load_session
     from ssd_jax.viewer.validate import save_folder_refusal
 
-    save_dir = Path(args.save_dir).resolve() if getattr(args, "save_dir", None) else default_save_dir(args.run)
-    refusal = (port_number_refusal(args.port) or bind_refusal(args.host, args.port)
-               or save_folder_refusal(save_dir))
+    sequence = getattr(args, "sequence", None)
+    save_dir = None if sequence else (
+        Path(args.save_dir).resolve() if getattr(args, "save_dir", None) else default_save_dir(args.run))
+    refusal = ((sequence_refusal(args) if sequence else None) or port_number_refusal(args.port)
+               or bind_refusal(args.host, args.port) or (save_folder_refusal(save_dir) if save_dir else None))
     if refusal is not None:
         raise SystemExit(f"error: {refusal}")
     try:
-        session = load_session(args.run, args.data, args.compare)
+        session = load_sequence_session(args.run, sequence) if sequence else load_session(args.run, args.data,
+                                                                                            args.compare)
     except ViewError as error:
         raise SystemExit(f"error: {error}") from None
-    viewer = serve(session, args.host, args.port, save_dir)
+    if sequence:
+        viewer = serve_sequence(session, args.host, args.port)
+        shown = (f"run {session.run_dir}, sequence {session.sequence_path}: object {session.sequence.object_id}, "
+                 f"{len(session.sequence)} frames")
+    else:
+        viewer = serve(session, args.host, args.port, save_dir)
+        shown = (f"run {session.run_dir}, {len(session.objects)} objects, {len(session.comparisons)} comparison "
+                 f"runs; Save PLY writes into {save_dir}")
     port = viewer.server.get_port()
     warning = exposure_warning(args.host, port, save_dir)
     if warning is not None:
         print(warning, file=sys.stderr, flush=True)
-    print(f"SSD viewer: {address(args.host, port)} (run {session.run_dir}, {len(session.objects)} objects, "
-          f"{len(session.comparisons)} comparison runs; Save PLY writes into {save_dir}); Ctrl-C stops it",
-          flush=True)
+    print(f"SSD viewer: {address(args.host, port)} ({shown}); Ctrl-C stops it", flush=True)
     try:
         while True:
             time.sleep(3600)

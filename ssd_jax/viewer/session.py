@@ -260,14 +260,19 @@ def _patch_sizes(dataset: Dataset, model: methods.TrainedModel, objects: Sequenc
     return radius, size
 
 
-def load_session(run: str | Path, data: str | None = None, compare: Sequence[str | Path] = ()) -> Session:
-    """Reads the SSD run, its dataset and the comparison runs; ViewError with one line if any is unusable."""
+def load_ssd_run(run: str | Path) -> tuple[Path, dict | None, methods.TrainedModel]:
+    """(folder, its ``cli.json`` or None, the model) of ``--run``; ViewError unless a readable SSD run."""
     run_dir = Path(run)
     record = read_cli_record(run_dir) if run_dir.is_dir() else None
     if record is not None and record["method"] != "ssd":
         raise ViewError(f"--run {run_dir}: a {record['method']} run; the viewer renders SSD runs "
                         "(give it with --compare)")
-    model = load_model("ssd", run_dir, "--run")
+    return run_dir, record, load_model("ssd", run_dir, "--run")
+
+
+def load_session(run: str | Path, data: str | None = None, compare: Sequence[str | Path] = ()) -> Session:
+    """Reads the SSD run, its dataset and the comparison runs; ViewError with one line if any is unusable."""
+    run_dir, record, model = load_ssd_run(run)
     data_path, data_source = _dataset_path(data, record, run_dir)
     dataset = _read_dataset(data_path, data_source)
     objects = tuple(sorted(model.extras["trained_objects"]))

@@ -1,4 +1,4 @@
-"""What the viewer's server accepts from a browser: checked names, forces, rays and choices, and the one way it writes.
+"""What the viewer's server accepts from a browser: checked names, forces, frames, rays, choices; the one way it writes.
 
 A page can send any value for any of its controls (viser casts a slider's
 value to ``float``, so ``"nan"`` and ``1e309`` arrive as numbers, and a page
@@ -13,6 +13,7 @@ overwrite is asked, and never through a symbolic link:
 
     name = check_save_name("bent.ply")                          # "bent.ply"
     force = check_force([0.1, -2.0, 0.3], low, high)            # (3,) float32
+    frame = check_frame(3, len(sequence))                       # 3
     path = save_in_folder(write, Path("views"), name, overwrite=False)
 """
 
@@ -118,6 +119,18 @@ def check_ray(origin: Sequence[object], direction: Sequence[object]) -> tuple[np
     if length == 0.0:
         raise Refused("the click's ray has no direction")
     return checked[0], checked[1] / length
+
+
+def check_frame(value: object, count: int) -> int:
+    """The frame slider's ``value`` as a frame number, if it is a whole number in [0, ``count`` - 1];
+    ``Refused`` naming the value and the frames otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise Refused(f"frame {quoted(value)} is not a number")
+    if not math.isfinite(value) or value != int(value):
+        raise Refused(f"frame {value!r} is not a whole number")
+    if not 0 <= value < count:
+        raise Refused(f"frame {int(value)} is outside the sequence's frames 0-{count - 1}")
+    return int(value)
 
 
 def check_choice(value: object, options: Sequence[str], label: str) -> str:
