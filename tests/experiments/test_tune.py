@@ -20,6 +20,8 @@ def test_a_setting_is_scored_on_validation_scenes_carved_from_the_training_set(t
     assert row["epochs"] == 2 and row["overrides"] == {"epochs": 2, "lr_networks": 0.001}
     assert row["validation"]["num_scenes"] == len(carved.test) and row["validation"]["cd_mean"] > 0
     assert row["nominal_train"]["num_scenes"] == len(dataset.object_ids)
+    assert row["deformed_train"]["num_scenes"] == len(carved.train) - len(dataset.object_ids)
+    assert row["provenance"]["code_fingerprint"]
     logged = [json.loads(line) for line in (tmp_path / "tune" / "highest" / "ablation.jsonl").read_text().splitlines()]
     assert logged == [row]
-    assert "| short | 2 |" in (tmp_path / "tune" / "highest" / "ablation.md").read_text()
+    assert "| short | 0 | 2 |" in (tmp_path / "tune" / "highest" / "ablation.md").read_text()
