@@ -1,6 +1,8 @@
 """SSD's per-object envelope templates: the offset surface of a sphere cloud against the analytic
 offset sphere, refusals, the run file, and a run trained, reloaded and adapted with them."""
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -74,9 +76,16 @@ def test_templates_file_round_trip_and_a_face_past_the_vertices_is_refused(tmp_p
         load_templates(tmp_path / "bad.npz")
 
 
-def test_a_run_with_envelopes_renders_each_object_on_its_own_template(tmp_path):
+@pytest.fixture(scope="module")
+def envelope_run(tmp_path_factory):
+    """(dataset, run folder, model) of a smoke run with envelopes on 3 analytic objects."""
     dataset = make_dataset(num_objects=3, num_deformations=4)
-    model = ssd.fit(dataset, tmp_path, preset=ENVELOPE_SMOKE, progress=False)
+    folder = tmp_path_factory.mktemp("envelope_run")
+    return dataset, folder, ssd.fit(dataset, folder, preset=ENVELOPE_SMOKE, progress=False)
+
+
+def test_a_run_with_envelopes_renders_each_object_on_its_own_template(envelope_run):
+    dataset, folder, model = envelope_run
     templates = model.extras["templates"]
     # the spheres' radii grow with the object id: so do their envelopes
     sizes = [np.linalg.norm(templates[o].vertices, axis=1).mean() for o in (0, 1, 2)]
@@ -85,7 +94,7 @@ def test_a_run_with_envelopes_renders_each_object_on_its_own_template(tmp_path):
     for scene, mesh in zip(scenes, ssd.reconstruct(model, scenes)):
         assert mesh.is_watertight
         np.testing.assert_array_equal(mesh.faces, templates[scene.object_id].faces)
-    reloaded = ssd.load(tmp_path)
+    reloaded = ssd.load(folder)
     for object_id in (0, 1, 2):
         np.testing.assert_array_equal(reloaded.extras["templates"][object_id].vertices, templates[object_id].vertices)
     new_object = make_sphere_scene(5, None, np.zeros(3), np.random.default_rng(3))
@@ -106,9 +115,9 @@ def test_template_closest_is_the_nearest_surface_point_by_brute_force():
     np.testing.assert_array_equal(closest[len(template.vertices):], np.repeat(closest[:1], 3, 0))
 
 
-def test_a_run_with_envelopes_without_its_templates_file_is_refused(tmp_path):
-    dataset = make_dataset(num_objects=2, num_deformations=2)
-    ssd.fit(dataset, tmp_path, preset=ENVELOPE_SMOKE, progress=False)
-    (tmp_path / TEMPLATES_FILE).unlink()
+def test_a_run_with_envelopes_without_its_templates_file_is_refused(envelope_run, tmp_path):
+    _, folder, _ = envelope_run
+    copy = shutil.copytree(folder, tmp_path / "run")
+    (copy / TEMPLATES_FILE).unlink()
     with pytest.raises(FileNotFoundError, match="templates.npz: missing"):
-        ssd.load(tmp_path)
+        ssd.load(copy)
