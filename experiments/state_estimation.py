@@ -60,9 +60,10 @@ from ssd_jax.ssd import config as ssd_configs  # noqa: E402
 EXPERIMENT = "state_estimation"
 SPLITS = paper_numbers.TABLE_II_SPLITS
 FIGURE_POINTS = 4000  # points of each cloud drawn in a figure
-# SSD trains here with the cylinder template of radius 0.5, not the ``cpu`` preset's 0.25, its other settings
-# the preset's: docs/results/state_estimation.md, section 7, says why.
-SSD_TRAINING_OVERRIDES = {"template_radius": 0.5}
+# SSD trains here with the cylinder template of radius 0.5 and no L_tv, not the ``cpu`` preset's envelopes, its
+# other settings the preset's: docs/results/state_estimation.md, section 7, says why the radius; the envelopes
+# have not been evaluated for state estimation yet.
+SSD_TRAINING_OVERRIDES = {"template": "cylinder", "template_radius": 0.5, "template_vec_weight": 0.0}
 UNNAMED = "estimate"  # the one strategy of a method that names none
 
 

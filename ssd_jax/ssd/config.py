@@ -5,12 +5,12 @@ Presets (``preset(name, **overrides)``):
          learning rates (1e-4 codes, 5e-5 networks); each step draws a fixed
          number of query, template and surface points per scene (the paper does
          not say how many it uses)
-  cpu    the default: the same model, loss and 500 epochs, with the training
-         settings chosen on validation scenes (docs/results/ablation.md): peak
+  cpu    the default: the same model and 500 epochs, with the settings chosen on
+         validation scenes (docs/results/ablation.md, docs/ssd_surface.md): peak
          learning rates 3e-3 (codes) and 1e-3 (networks) with a 5 % linear
          warm-up and a cosine decay to 0, each nominal scene visited 4 times an
-         epoch, 512 template and 512 surface points in L_CD, a cylinder template of
-         radius 0.25 (its exact closest points bound the rendered shape lower)
+         epoch, 512 template and 512 surface points in L_CD, per-object envelope
+         templates at 0.1 from each nominal surface, and L_tv at weight 1
   smoke  a tiny model for tests: seconds on tiny data
 """
 
@@ -126,7 +126,10 @@ PRESETS = {
         "nominal_repeats": 4,
         "template_points": 512,
         "surface_points": 512,
-        "template_radius": 0.25,
+        "template_radius": 0.25,  # a cylinder's, where ``template="cylinder"`` is set
+        "template": "envelope",
+        "template_offset": 0.1,
+        "template_vec_weight": 1.0,
     },
     "smoke": {
         "stn_point_widths": (8, 16, 32),
