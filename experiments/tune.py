@@ -30,6 +30,7 @@ import dataclasses
 import itertools
 import json
 import math
+import re
 import time
 from pathlib import Path
 
@@ -142,7 +143,42 @@ def ablation_table(path: Path) -> str:
             f"{first.get('num_train_scenes')}; test scenes are never used. Metrics as the tables "
             f"({first.get('eval_points')} samples per mesh); the nominal column scores the training "
             "set's nominal shapes (Table I's nominal cell), the deformed (train) columns its deformed "
-            "scenes (Table I's known cell).\n\n" + markdown_table(header, body))
+            "scenes (Table I's known cell).\n\n" + markdown_table(header, body) + seed_summary(rows))
+
+
+def setting_of(name: str) -> str:
+    """A row's setting: its name without a trailing seed mark (' s1', ' s2', ...)."""
+    return re.sub(r" s\d+$", "", name)
+
+
+def seed_summary(rows: list[dict]) -> str:
+    """Markdown: per setting run with several training seeds, the mean ± std over its seeds (population
+    std) of each seed's mean validation CD, deformed and nominal training CD, and F@0.01."""
+    groups: dict[str, list[dict]] = {}
+    for row in rows:
+        groups.setdefault(setting_of(row["name"]), []).append(row)
+    columns = [("validation CD x 1e3", lambda r: r["validation"]["cd_mean"]),
+               ("validation F@0.01", lambda r: r["validation"]["fscore"][scoring.tau_key(0.01)]["mean"]),
+               ("validation normal consistency", lambda r: r["validation"]["normal_consistency"]["mean"]),
+               ("deformed (train) CD x 1e3", lambda r: r.get("deformed_train", {}).get("cd_mean")),
+               ("deformed (train) F@0.01",
+                lambda r: r.get("deformed_train", {}).get("fscore", {}).get(scoring.tau_key(0.01), {}).get("mean")),
+               ("nominal (train) CD x 1e3", lambda r: r["nominal_train"]["cd_mean"])]
+    body = []
+    for setting, members in groups.items():
+        seeds = sorted({r.get("seed") for r in members})
+        if len(members) < 2 or len(seeds) != len(members):
+            continue
+        cells = []
+        for _, value in columns:
+            values = [value(r) for r in members]
+            mean, std = scoring.mean_std(values) if None not in values else (None, None)
+            cells.append("—" if mean is None else f"{tables.fmt_number(mean)} ± {tables.fmt_number(std)}")
+        body.append([setting, ", ".join(map(str, seeds)), *cells])
+    if not body:
+        return ""
+    return ("\n## Over training seeds\n\nEach cell: the mean ± std over the seeds of each seed's mean over its "
+            "scenes.\n\n" + markdown_table(["setting", "seeds", *(c for c, _ in columns)], body))
 
 
 def nearest_rules() -> list[FeatureRule]:

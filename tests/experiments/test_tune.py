@@ -25,3 +25,16 @@ def test_a_setting_is_scored_on_validation_scenes_carved_from_the_training_set(t
     logged = [json.loads(line) for line in (tmp_path / "tune" / "highest" / "ablation.jsonl").read_text().splitlines()]
     assert logged == [row]
     assert "| short | 0 | 2 |" in (tmp_path / "tune" / "highest" / "ablation.md").read_text()
+
+
+def test_the_seed_summary_averages_each_setting_over_its_seeds():
+    def row(name, seed, validation, train):
+        summary = lambda cd: {"cd_mean": cd, "fscore": {"0.01": {"mean": 0.5}}, "normal_consistency": {"mean": 0.9}}  # noqa: E731
+        return {"name": name, "seed": seed, "validation": summary(validation), "deformed_train": summary(train),
+                "nominal_train": summary(train)}
+
+    rows = [row("base", 0, 0.1, 0.06), row("base s1", 1, 0.3, 0.08), row("alone", 0, 9.0, 9.0)]
+    text = tune.seed_summary(rows)
+    assert "| base | 0, 1 | 0.2 ± 0.1 |" in text  # mean and population std of 0.1 and 0.3
+    assert "| 0.07 ± 0.01 |" in text and "alone" not in text  # a setting of one seed is left out
+    assert tune.seed_summary([rows[2]]) == ""
