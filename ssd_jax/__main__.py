@@ -10,9 +10,11 @@
     python -m ssd_jax [--debug] estimate --run RUN --object I --force FX FY FZ --points observed.ply
                                          --out mesh.ply [--overwrite] [--units normalised|metric]
     python -m ssd_jax [--debug] view --run RUN [--data PATH] [--compare RUN ...] [--host 127.0.0.1] [--port P]
-                                     [--save-dir DIR]
+                                     [--save-dir DIR] [--units normalised|metric]
     python -m ssd_jax [--debug] view --run RUN --sequence FILE [--host 127.0.0.1] [--port P]
+                                     [--units normalised|metric]
     python -m ssd_jax [--debug] track --run RUN --object K --sequence FILE --out meshes/ [--overwrite]
+                                      [--units normalised|metric]
 
 A force is three numbers in any float notation, comma- or space-separated
 (``--force -1.2e+00,3,4`` or ``--force -1.2e+00 3 4``).
@@ -37,15 +39,16 @@ it was. ``--contact`` is a ``.npy`` (C, 3) array or a text file of C rows
 "x y z" in ``--units`` (below); without it the object's nominal contact is
 used.
 
-``render`` and ``estimate`` take and give lengths in ``--units``:
-``normalised`` (the default) is the data's frame [-1, 1]^3; ``metric`` is
-metres in the object's frame, mapped by the transform the run's data records
-of the object (``ssd_jax.data.transform``: its scenes' scale and its offset,
-which ``python -m ssd_jax.data import`` records; data without offsets, the
-simulator's, give metres about the object's normalisation centre, with a
-warning). The contact and the observed points are mapped into the
-normalised frame before they are checked against it, and the mesh or points
-written are mapped back. Forces are newtons in either.
+``render``, ``estimate``, ``track`` and ``view`` take and give lengths in
+``--units`` (``ssd_jax.units``): ``normalised`` (the default) is the data's
+frame [-1, 1]^3; ``metric`` is metres in the object's frame, mapped by the
+transform the run's data records of the object (``ssd_jax.data.transform``:
+its scenes' scale and its offset, which ``python -m ssd_jax.data import``
+records; data without offsets, the simulator's, give metres about the
+object's normalisation centre, with a warning). The contact, the observed
+points and a sequence's frames are mapped into the normalised frame before
+they are checked against it, and the meshes or points written or shown are
+mapped back. Forces are newtons in either.
 
 ``render`` and ``estimate`` refuse an ``--out`` inside the run folder or
 naming one of the command's inputs (the run's data, ``--points``,
@@ -82,12 +85,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax import distributed, host_memory, methods, run_folder, scoring, track_command, viewer
+from ssd_jax import distributed, host_memory, methods, run_folder, scoring, track_command, units, viewer
 from ssd_jax.console import USER_ERRORS, bounded_int, one_line, one_line_output
 from ssd_jax.io import export_mesh, read_json, write_json, written_by_export_mesh
 from ssd_jax.data.fingerprint import data_fingerprint
 from ssd_jax.data.ply import read_ply_vertices
-from ssd_jax.data.transform import IDENTITY, ObjectTransform, object_transform
+from ssd_jax.data.transform import IDENTITY, ObjectTransform
 
 CLI_FILE = run_folder.RECORD_FILE
 METRICS_FILE = "metrics.json"
@@ -100,9 +103,6 @@ MAX_OBSERVED_FILE_BYTES = 256 * 2**20  # an observed cloud larger than this is r
 OBSERVED_WARNED_REACH = 0.1  # normalised units past the frame beyond which observed points are warned about
 OBSERVED_REFUSED_REACH = 1.0  # ... and refused: a cloud in other units than the data's normalised frame
 SHAPE_REACH_WARNING = 0.1  # a rendered shape reaching this far past the frame [-1, 1]^3 is warned about
-UNITS = ("normalised", "metric")  # --units of render and estimate
-UNITS_HELP = ("lengths in and out: normalised (the data's frame [-1, 1]^3) or metric (metres in the object's frame, "
-              "by the transform the run's data records)")
 
 
 def refuse(message: str) -> None:
@@ -199,40 +199,6 @@ def _mapped_note(transform: ObjectTransform) -> str:
     return "" if transform == IDENTITY else " (given in metres, mapped by the data's transform of the object)"
 
 
-def _units_transform(units: str, recorded: dict, object_id: int) -> ObjectTransform:
-    """The map between ``--units`` and the normalised frame of ``object_id``: the identity for
-    ``normalised``; for ``metric``, the transform the run's data records (warned about where the data
-    records no offsets)."""
-    if units == "normalised":
-        return IDENTITY
-    dataset, data_path = _dataset(recorded["data"])
-    if not len(dataset.object_offsets):
-        warn(f"{data_path} records no object offsets (not imported by python -m ssd_jax.data import): metres are "
-             f"about object {object_id}'s normalisation centre")
-    return object_transform(dataset, object_id)
-
-
-def _in_units(shape, transform: ObjectTransform):
-    """A rendered or estimated shape (a mesh or ``methods.SurfacePoints``) as a trimesh object in the
-    command's units."""
-    import trimesh
-
-    if isinstance(shape, methods.SurfacePoints):
-        return trimesh.PointCloud(transform.to_metres(shape.points))
-    return trimesh.Trimesh(transform.to_metres(shape.vertices), shape.faces, process=False)
-
-
-def _dataset(data: str | None):
-    """(dataset, resolved path) of ``--data`` (None: the simulator's cached ``paper`` dataset)."""
-    from ssd_jax.data import load
-
-    if data is None:
-        from ssd_jax.sim import default_dataset_path
-
-        data = str(default_dataset_path("paper"))
-    return load(data), str(Path(data).resolve())
-
-
 def _well_formed_range(ranges) -> bool:
     """Whether a recorded training range has ``methods.training_range``'s layout."""
     try:
@@ -260,7 +226,7 @@ def _training_range(record: dict, run_dir: Path) -> dict | None:
             refuse(f"{run_dir / CLI_FILE}: field 'training_range' does not have the layout that train records")
         return ranges
     try:
-        dataset, _ = _dataset(record["data"])
+        dataset, _ = units.load_data(record["data"])
         return methods.training_range(splits.make(record["split"], dataset, **record["options"]).train)
     except USER_ERRORS as error:
         warn(f"{run_dir / CLI_FILE} records no training range and its recorded data cannot give one "
@@ -324,7 +290,7 @@ def command_train(args: argparse.Namespace) -> None:
     method = methods.get(args.method)
     if args.preset not in method.PRESETS:
         refuse(f"--preset {args.preset!r}: method {args.method} has presets {', '.join(method.PRESETS)}")
-    dataset, data_path = _dataset(args.data)
+    dataset, data_path = units.load_data(args.data)
     options = dict(args.option)
     split = splits.make(args.split, dataset, **options)
     untrained = methods.objects_without_training(split.train, split.test)
@@ -377,7 +343,7 @@ def command_render(args: argparse.Namespace) -> None:
     if args.contact is not None:
         inputs["--contact"] = Path(args.contact)
     _check_out(out, args.overwrite, run_dir, inputs)
-    transform = _units_transform(args.units, recorded, args.object)
+    transform = units.run_transform(args.units, recorded, args.object)
     contact = None if args.contact is None else _load_contact(Path(args.contact), transform)
     _check_query(_training_range(recorded, run_dir), run_dir, args.object, contact, args.force)
     method = methods.get(recorded["method"])
@@ -394,7 +360,7 @@ def command_render(args: argparse.Namespace) -> None:
     if reach > SHAPE_REACH_WARNING:
         warn(f"the shape reaches |coordinate| {methods.FRAME_HALF_WIDTH + reach:.4g}, far outside the data's "
              f"frame [-{methods.FRAME_HALF_WIDTH:g}, {methods.FRAME_HALF_WIDTH:g}]^3")
-    path = export_mesh(_in_units(shape, transform), out)
+    path = export_mesh(units.in_units(shape, transform), out)
     if isinstance(shape, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
         print(f"{path}: {len(shape.points)} surface points (a point cloud), {args.units}, in {milliseconds:.1f} ms")
         return
@@ -450,7 +416,7 @@ def command_estimate(args: argparse.Namespace) -> None:
     run_dir, out, force = Path(args.run), Path(args.out), args.force
     recorded = run_folder.read_record(run_dir)
     _check_out(out, args.overwrite, run_dir, {"the run's data": Path(recorded["data"]), "--points": Path(args.points)})
-    transform = _units_transform(args.units, recorded, args.object)
+    transform = units.run_transform(args.units, recorded, args.object)
     observed = _load_observed(Path(args.points), transform)
     _check_query(_training_range(recorded, run_dir), run_dir, args.object, None, force)
     method = methods.get(recorded["method"])
@@ -466,7 +432,7 @@ def command_estimate(args: argparse.Namespace) -> None:
     seconds = time.perf_counter() - start
     if isinstance(shape, methods.ReconstructionFailure):
         refuse(f"no estimate for object {args.object}: {shape.reason}; {_kept_or_not(out)}")
-    path = export_mesh(_in_units(shape, transform), out)
+    path = export_mesh(units.in_units(shape, transform), out)
     if isinstance(shape, methods.SurfacePoints):  # a point-cloud answer (the nearest baseline)
         print(f"{path}: {len(shape.points)} surface points (a point cloud), {args.units}, from {len(observed)} "
               f"observed points, in {seconds:.2f} s")
@@ -504,7 +470,7 @@ def command_evaluate(args: argparse.Namespace) -> None:
     metrics_path = run_dir / METRICS_FILE
     recorded = run_folder.read_record(run_dir)
     method = methods.get(recorded["method"])
-    dataset, data_path = _dataset(recorded["data"])
+    dataset, data_path = units.load_data(recorded["data"])
     fingerprint = data_fingerprint(dataset)
     _check_fingerprint(recorded, fingerprint, data_path, run_dir)
     split = splits.make(recorded["split"], dataset, **recorded["options"])
@@ -566,7 +532,7 @@ def main(argv: list[str] | None = None) -> None:
     render.add_argument("--contact", help=".npy or text file of (C, 3) contact points")
     render.add_argument("--out", required=True, help="output .ply")
     render.add_argument("--overwrite", action="store_true", help="replace an --out that ssd_jax did not write")
-    render.add_argument("--units", choices=UNITS, default="normalised", help=UNITS_HELP)
+    units.add_option(render)
     render.set_defaults(handler=command_render)
 
     evaluate = commands.add_parser("evaluate", help="score a run on its split's test scenes")
@@ -583,7 +549,7 @@ def main(argv: list[str] | None = None) -> None:
     estimate.add_argument("--points", required=True, help=".ply, .npy or text file of (N, 3) observed points")
     estimate.add_argument("--out", required=True, help="output .ply")
     estimate.add_argument("--overwrite", action="store_true", help="replace an --out that ssd_jax did not write")
-    estimate.add_argument("--units", choices=UNITS, default="normalised", help=UNITS_HELP)
+    units.add_option(estimate)
     estimate.add_argument("--strategy", default=None,
                           help="a named estimate strategy of the run's method (SSD: anchored, template; default: "
                                "the method's first)")

@@ -1,6 +1,7 @@
 """``python -m ssd_jax track``: a run tracks one object through a sequence file, a PLY per frame.
 
     python -m ssd_jax track --run RUN --object K --sequence FILE --out meshes/ [--overwrite]
+                            [--units normalised|metric]
 
 The run (any registered method's, ``ssd_jax.run_folder``) follows the
 sequence (``ssd_jax.data.sequence``, as ``experiments.tracking`` and
@@ -12,6 +13,13 @@ carrying up to twice the object's largest training force
 percentile after the first frame (which compiles) and the refused frames.
 A bad frame (no point, a non-finite value, a force outside the range) is one
 warning line naming its number, and the track goes on.
+
+``--units metric`` (``ssd_jax.units``): the sequence's lengths (observed
+points, cameras, ground-truth vertices) are metres in the object's frame,
+mapped into the normalised frame by the transform the run's data records of
+the object before the frames are checked and tracked, and every PLY is
+written in metres. ``normalised`` (the default) takes and writes the data's
+frame as it is. Forces are newtons in either.
 
 ``--out`` may not be inside the run folder; a file there that this program
 did not write (a PLY without its mark, a latencies.json of anything else) is
@@ -27,13 +35,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import trimesh
 from tqdm.auto import tqdm
 
-from ssd_jax import methods, run_folder
+from ssd_jax import methods, run_folder, units
 from ssd_jax.data.sequence import read_sequence
 from ssd_jax.io import export_mesh, read_json, write_json, written_by_export_mesh
-from ssd_jax.methods import ReconstructionFailure, SurfacePoints
+from ssd_jax.methods import ReconstructionFailure
 from ssd_jax.track import Tracker, force_limit_of
 
 LATENCIES_FILE = "latencies.json"
@@ -69,11 +76,6 @@ def check_out(out: Path, run_dir: Path, frames: int, overwrite: bool) -> None:
                          "--overwrite to replace them, or choose another --out")
 
 
-def exportable(answer) -> trimesh.Trimesh | trimesh.PointCloud:
-    """A mesh as it is; the lookup's surface points as a point cloud."""
-    return trimesh.PointCloud(np.asarray(answer.points)) if isinstance(answer, SurfacePoints) else answer
-
-
 def latency_summary(seconds: list[float]) -> dict:
     """Median and 95th percentile of the frames after the first (None without them)."""
     after = seconds[1:]
@@ -89,6 +91,8 @@ def command_track(args: argparse.Namespace) -> None:
     if sequence.object_id != args.object:
         raise ValueError(f"{args.sequence} is a sequence of object {sequence.object_id}, not --object {args.object}")
     check_out(out, run_dir, len(sequence), args.overwrite)
+    transform = units.run_transform(args.units, record, args.object)
+    sequence = units.sequence_to_normalised(sequence, transform)
     model = methods.get(record["method"]).load(run_dir)
     limit = force_limit_of(record.get("training_range") or {}, args.object)
     tracker = Tracker(model, args.object, force_limit=limit)
@@ -102,10 +106,10 @@ def command_track(args: argparse.Namespace) -> None:
             print(f"warning: {answer.reason}", file=sys.stderr)
             rows.append({"frame": frame, "seconds": seconds[-1], "written": None, "refused": answer.reason})
             continue
-        path = export_mesh(exportable(answer), frame_file(out, frame))
+        path = export_mesh(units.in_units(answer, transform), frame_file(out, frame))
         rows.append({"frame": frame, "seconds": seconds[-1], "written": path.name, "refused": None})
     write_json({"kind": LATENCIES_KIND, "method": record["method"], "object": args.object,
-                "sequence": str(args.sequence), "force_limit_n": limit, "frames": rows,
+                "sequence": str(args.sequence), "units": args.units, "force_limit_n": limit, "frames": rows,
                 "after_first_frame": latency_summary(seconds),
                 "refused_frames": [frame for frame, _ in tracker.refused]}, out / LATENCIES_FILE)
     written = sum(row["written"] is not None for row in rows)
@@ -121,4 +125,5 @@ def add_parser(commands) -> None:
     track.add_argument("--sequence", required=True, help="a sequence .npz (ssd_jax.data.sequence)")
     track.add_argument("--out", required=True, help="output folder of frame_NNNN.ply and latencies.json")
     track.add_argument("--overwrite", action="store_true", help="replace files in --out that ssd_jax did not write")
+    units.add_option(track)
     track.set_defaults(handler=command_track)

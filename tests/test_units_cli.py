@@ -1,6 +1,10 @@
-"""Metres in and out of ``render`` and ``estimate`` (``--units metric``): a beam scanned in millimetres and bent by
-a known field, imported, looked up by the nearest baseline and rendered back in metres, against its analytic
-bounding box; metric and normalised answers one transform apart; data without offsets warned about."""
+"""Metres in and out of ``render``, ``estimate`` and ``track`` (``--units metric``): a beam scanned in millimetres
+and bent by a known field, imported, looked up by the nearest baseline and rendered back in metres, against its
+analytic bounding box; metric and normalised answers one transform apart (the track's PLYs too, frame by frame);
+data without offsets warned about; a sequence in millimetres given as metres refused frame by frame."""
+
+import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -9,7 +13,9 @@ import trimesh
 from ssd_jax import __main__ as cli
 from ssd_jax.data import Dataset, load, save
 from ssd_jax.data import __main__ as data_cli
+from ssd_jax.data.sequence import FrameSequence, write_sequence
 from ssd_jax.data.transform import object_transform
+from ssd_jax.sim.sequence import surface_draw
 from tests import bent_beam
 
 FORCE_INDEX = 3  # the 2 N press
@@ -95,3 +101,56 @@ def test_observed_points_in_millimetres_given_as_metres_are_refused_naming_the_m
                   str(folder / "seen_mm.txt"), "--units", "metric", "--out", str(folder / "mm.ply")])
     assert "(given in metres, mapped by the data's transform of the object); give them in metres" in str(refusal.value)
     assert not (folder / "mm.ply").exists()
+
+
+def beam_sequence_in_metres() -> FrameSequence:
+    """The beam pressed at F_y = 1 N, then 2 N: each frame the top half of its bent vertices, metres."""
+    forces = (1.0, 2.0)
+    rest = bent_beam.bent_beam(0.0)
+    vertices, faces = np.asarray(rest.vertices), np.asarray(rest.faces)
+    surface_faces, weights = surface_draw(vertices, faces, 200, np.random.default_rng(0))
+    observed = []
+    for force_y in forces:
+        bent = np.asarray(bent_beam.bent_beam(force_y).vertices)
+        observed.append(bent[bent[:, 1] > bent[:, 1].mean()].astype(np.float32))
+    return FrameSequence(
+        object_id=0, deform_id=1, fraction=np.array(forces) / forces[-1],
+        force=np.float32([[0.0, f, 0.0] for f in forces]), camera=np.float32([[0.0, 0.5, 0.1]] * len(forces)),
+        observed=tuple(observed), rest_vertices=vertices.astype(np.float32),
+        displacement=(np.asarray(bent_beam.bent_beam(forces[-1]).vertices) - vertices).astype(np.float32),
+        faces=faces, surface_faces=surface_faces, surface_weights=weights.astype(np.float32), noise_std=0.0,
+        outlier_fraction=0.0, seed=0, scale=1.0)
+
+
+def track(run, sequence_file, out, units: str) -> list[np.ndarray]:
+    """The vertices (or points) of each frame's PLY that ``track`` writes in ``units``."""
+    cli.main(["track", "--run", str(run), "--object", "0", "--sequence", str(sequence_file), "--out", str(out),
+              "--units", units])
+    assert json.loads((out / "latencies.json").read_text())["units"] == units
+    return [np.asarray(trimesh.load(out / f"frame_{frame:04d}.ply", process=False).vertices) for frame in (0, 1)]
+
+
+def test_tracked_plys_in_metres_are_the_normalised_ones_mapped_by_the_recorded_transform(beam_run):
+    folder, data, run = beam_run
+    metres = beam_sequence_in_metres()
+    transform = object_transform(load(data), 0)
+    scale, offset = transform.scale, np.asarray(transform.offset)
+    by_hand = dataclasses.replace(metres, observed=tuple(((p - offset) / scale).astype(np.float32)
+                                                         for p in metres.observed))
+    normalised = track(run, write_sequence(by_hand, folder / "seq_normalised.npz"), folder / "track_n", "normalised")
+    metric = track(run, write_sequence(metres, folder / "seq_metres.npz"), folder / "track_m", "metric")
+    for frame_metric, frame_normalised in zip(metric, normalised):
+        np.testing.assert_allclose(frame_metric, frame_normalised * scale + offset, rtol=0, atol=1e-6)
+    assert_bounding_box_matches(metric[1], 2.0)  # the 2 N press looked up, back in metres
+
+
+def test_a_sequence_in_millimetres_given_as_metres_is_refused_frame_by_frame(beam_run, capsys):
+    folder, _, run = beam_run
+    metres = beam_sequence_in_metres()
+    millimetres = dataclasses.replace(metres, observed=tuple(p * 1000.0 for p in metres.observed))
+    cli.main(["track", "--run", str(run), "--object", "0", "--sequence",
+              str(write_sequence(millimetres, folder / "seq_mm.npz")), "--out", str(folder / "track_mm"),
+              "--units", "metric"])
+    captured = capsys.readouterr()
+    assert "warning: frame 0: observed points reach" in captured.err and "refused frames 0, 1" in captured.out
+    assert not (folder / "track_mm" / "frame_0000.ply").exists()
