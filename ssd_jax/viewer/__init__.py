@@ -1,8 +1,9 @@
 """The interactive viewer: press an object with a force and watch SSD deform it live, in the browser (viser).
 
     python -m ssd_jax view --run DIR [--data PATH] [--compare RUN ...] [--port 8080] [--host 127.0.0.1]
-                           [--save-dir DIR]
+                           [--save-dir DIR] [--units normalised|metric]
     python -m ssd_jax view --run DIR --sequence FILE [--port 8080] [--host 127.0.0.1]   # play a sequence
+                           [--units normalised|metric]
 
 Modules: ``session`` (what a view reads and computes, without a GUI: the run,
 its dataset, the training force range, contact patches, the fast SSD

@@ -16,6 +16,15 @@ and pushes its vertices to every open page; the Chamfer and the comparison
 shapes (VIRDO's marching cubes take seconds) are computed by a background
 thread once the changes pause, always for the latest state.
 
+The session works in the data's normalised frame and the page shows the
+session's ``units`` (``--units metric``: metres in the shown object's frame).
+The one place between the two is ``Viewer.frame``, the shown object's
+transform: every geometry drawn (SSD's mesh, the patch, the force's arrow,
+the ground truth, the comparison shapes) and the scene's layout (labels,
+spacing, point sizes, camera) are mapped by it, a click's ray is mapped
+back by it before the patch is chosen, and Save PLY writes the mesh mapped
+by it.
+
 Whatever a page sends is checked against the server's own state
 (``validate``): a slider value that is not finite or lies outside the
 session's force range, an object or scene that is not one of the server's
@@ -45,9 +54,11 @@ import viser
 
 from ssd_jax import scoring
 from ssd_jax.data import Scene
+from ssd_jax.data.transform import ObjectTransform
 from ssd_jax.io import export_mesh
 from ssd_jax.methods import ReconstructionFailure, SurfacePoints
 from ssd_jax.ssd.reconstruct import nominal_contact, to_mesh
+from ssd_jax.units import METRIC, in_units
 from ssd_jax.viewer.session import Comparison, Session, SSDRenderer, first_hit, patch_at
 from ssd_jax.viewer.validate import Refused, check_choice, check_force, check_ray, quoted, save_in_folder
 
@@ -55,6 +66,9 @@ TIMING_WINDOW = 20  # updates in the median shown
 CLICK_SAMPLES = 20_000  # surface samples of the mesh a click's patch is taken from
 COMPARISON_SPACING = 1.0  # normalised units between the shapes, along -y
 LABEL_OFFSET = (0.0, 0.35, 0.0)  # a shape's label, from its origin: above its middle
+CAMERA_DIRECTION = (1.7, 0.6, 0.9)  # normalised: the initial camera's position from where it looks
+PATCH_POINT_SIZE, TRUTH_POINT_SIZE, COMPARE_POINT_SIZE = 0.02, 0.005, 0.01  # normalised units
+ARROW_SHAFT, ARROW_HEAD, ARROW_HEAD_LENGTH = 0.01, 0.03, 0.06  # normalised units
 SEE_THROUGH = 0.6  # opacity of SSD's mesh while the ground-truth points (inside it) are shown
 TRUTH_POINTS_SHOWN = 5_000  # most ground-truth points drawn (the Chamfer uses them all)
 BACKGROUND_QUIET_SECONDS = 0.15  # pause in the changes before the Chamfer and comparisons start
@@ -190,9 +204,10 @@ class Viewer:
         self.update_seconds: collections.deque = collections.deque(maxlen=TIMING_WINDOW)
         self.updates = 0
         self.chamfer: dict[str, float | None] = {}  # "ssd" and each comparison's method -> Chamfer x 1e3
-        self.vertices: np.ndarray | None = None  # (V, 3) SSD's shown vertices
+        self.vertices: np.ndarray | None = None  # (V, 3) SSD's shown vertices, normalised frame
         first = session.objects[0]
         self.state = self._scene_state(first, initial_scene(session.scenes_of(first)))
+        self.placed: ObjectTransform | None = None  # the transform the scene's layout was placed by
         self._build_scene()
         self._build_gui()
         self._background = _LatestWorker(self._background_work, BACKGROUND_QUIET_SECONDS)
@@ -200,31 +215,64 @@ class Viewer:
 
     # --- construction -------------------------------------------------------------------------------
 
+    @property
+    def frame(self) -> ObjectTransform:
+        """The shown object's map from the normalised frame to the page's units."""
+        return self.session.transforms[self.state.object_id]
+
+    def shown(self, points: np.ndarray, object_id: int | None = None) -> np.ndarray:
+        """(N, 3) float32: normalised points (N, 3) in the page's units, by the shown object's transform
+        (or ``object_id``'s)."""
+        transform = self.frame if object_id is None else self.session.transforms[object_id]
+        return transform.to_metres(points).astype(np.float32)
+
     def _build_scene(self) -> None:
         scene = self.server.scene
         scene.set_up_direction("+y")
-        below = COMPARISON_SPACING * len(self.session.comparisons)
-        look_at = np.array([0.0, -below / 2, 0.0])
-        self.server.initial_camera.look_at = look_at
-        self.server.initial_camera.position = look_at + np.array([1.7, 0.6, 0.9]) * (1 + 0.6 * below)
         self._show_template(self.state.object_id)
-        scene.add_label("/ssd_label", "SSD", position=LABEL_OFFSET)
-        self.patch = scene.add_point_cloud("/contact_patch", self.state.contact, PATCH_COLOUR,
-                                           point_size=0.02, precision="float32")
+        self.ssd_label = scene.add_label("/ssd_label", "SSD")
+        self.patch = scene.add_point_cloud("/contact_patch", self.shown(self.state.contact), PATCH_COLOUR,
+                                           point_size=PATCH_POINT_SIZE, precision="float32")
         self.arrow = scene.add_arrows("/force", self._arrow_points(self.state), PATCH_COLOUR,
-                                      shaft_radius=0.01, head_radius=0.03, head_length=0.06)
+                                      shaft_radius=ARROW_SHAFT, head_radius=ARROW_HEAD, head_length=ARROW_HEAD_LENGTH)
         self.truth = scene.add_point_cloud("/ground_truth", np.zeros((1, 3), np.float32), TRUTH_COLOUR,
-                                           point_size=0.005, precision="float32")
+                                           point_size=TRUTH_POINT_SIZE, precision="float32")
         self.compare_nodes: dict[int, viser.SceneNodeHandle] = {}
-        for index, comparison in enumerate(self.session.comparisons):
-            scene.add_label(f"/compare_label_{index}", comparison.method,
-                            position=np.add(LABEL_OFFSET, (0.0, -COMPARISON_SPACING * (index + 1), 0.0)))
+        self.compare_labels = [scene.add_label(f"/compare_label_{index}", comparison.method)
+                               for index, comparison in enumerate(self.session.comparisons)]
+        self._place_layout()
+
+    def _below(self, index: int) -> np.ndarray:
+        """(3,) normalised offset of comparison ``index`` (0-based) from SSD's shape, along -y."""
+        return np.array([0.0, -COMPARISON_SPACING * (index + 1), 0.0])
+
+    def _place_layout(self) -> None:
+        """Places the labels, point and arrow sizes and the camera by the shown object's transform (open
+        pages' cameras too, where another object's transform had placed them)."""
+        frame = self.frame
+        below = COMPARISON_SPACING * len(self.session.comparisons)
+        look_at = np.array([[0.0, -below / 2, 0.0]])
+        target = tuple(frame.to_metres(look_at)[0])
+        position = tuple(frame.to_metres(look_at + np.array(CAMERA_DIRECTION) * (1 + 0.6 * below))[0])
+        self.server.initial_camera.look_at, self.server.initial_camera.position = target, position
+        if self.placed is not None:
+            for client in self.server.get_clients().values():
+                client.camera.look_at, client.camera.position = target, position
+        self.ssd_label.position = tuple(frame.to_metres(np.array([LABEL_OFFSET]))[0])
+        for index, label in enumerate(self.compare_labels):
+            label.position = tuple(frame.to_metres(np.add(LABEL_OFFSET, self._below(index))[None])[0])
+        self.patch.point_size = PATCH_POINT_SIZE * frame.scale
+        self.truth.point_size = TRUTH_POINT_SIZE * frame.scale
+        self.arrow.shaft_radius, self.arrow.head_radius = ARROW_SHAFT * frame.scale, ARROW_HEAD * frame.scale
+        self.arrow.head_length = ARROW_HEAD_LENGTH * frame.scale
+        self.placed = frame
 
     def _build_gui(self) -> None:
         gui, session = self.server.gui, self.session
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.main_panel.dock_right()
-        gui.add_markdown(f"**SSD** `{session.run_dir}` on `{session.data_path.name}`")
+        gui.add_markdown(f"**SSD** `{session.run_dir}` on `{session.data_path.name}`, lengths "
+                         + ("in metres (the object's frame)" if session.units == METRIC else "normalised"))
         self.object_options = {f"{i}: {session.object_names[i]}": i for i in session.objects}
         self.object_dropdown = gui.add_dropdown("Object", tuple(self.object_options))
         self.object_dropdown.on_update(self._on_object)
@@ -331,7 +379,9 @@ class Viewer:
         self.press_at(event.ray_origin, event.ray_direction)
 
     def press_at(self, ray_origin, ray_direction) -> np.ndarray | None:
-        """Presses SSD's shown mesh where the ray (world frame) first meets it; returns that (3,) point."""
+        """Presses SSD's shown mesh where the ray (the page's frame) first meets it; returns that (3,)
+        point in the page's frame. The ray is mapped into the normalised frame (a uniform scale and a
+        shift: the direction is kept), where the patch is chosen."""
         with self._lock:
             try:
                 ray_origin, ray_direction = check_ray(ray_origin, ray_direction)
@@ -339,7 +389,7 @@ class Viewer:
                 self.status_text.content = f"Refused: {refusal}"
                 return None
             mesh = to_mesh(self.vertices, self.renderer.template(self.state.object_id))
-            hit = first_hit(mesh, ray_origin, ray_direction)
+            hit = first_hit(mesh, self.frame.to_normalised(ray_origin[None])[0], ray_direction)
             if hit is None:
                 self.status_text.content = "The click missed the mesh."
                 return None
@@ -348,7 +398,8 @@ class Viewer:
             contact = patch_at(samples, hit, self.session.patch_radius[object_id],
                                self.session.patch_size[object_id])
             self.state = dataclasses.replace(self.state, contact=contact, nominal_patch=False)
-            self.status_text.content = (f"Pressed at ({', '.join(f'{v:.3f}' for v in hit)}): "
+            hit = self.frame.to_metres(hit[None])[0]
+            self.status_text.content = (f"Pressed at ({', '.join(f'{v:.4g}' for v in hit)}): "
                                         f"{len(contact)} contact points.")
             self._refresh(contact_changed=True)
             return hit
@@ -361,10 +412,10 @@ class Viewer:
         self.save(self.ply_name.value, bool(self.overwrite_checkbox.value))
 
     def save(self, name: object, overwrite: bool) -> Path | None:
-        """Writes SSD's shown mesh as ``save_dir / name``; the path, or None when refused or failed (the
-        panel says why)."""
+        """Writes SSD's shown mesh, in the page's units, as ``save_dir / name``; the path, or None when
+        refused or failed (the panel says why)."""
         with self._lock:
-            mesh = to_mesh(self.vertices, self.renderer.template(self.state.object_id))
+            mesh = in_units(to_mesh(self.vertices, self.renderer.template(self.state.object_id)), self.frame)
             shown = f"{self.save_dir.name}/{name}"
             try:
                 written = save_in_folder(lambda path: export_mesh(mesh, path), self.save_dir, name, overwrite)
@@ -409,18 +460,18 @@ class Viewer:
         dropdown.value = value
 
     def _arrow_points(self, state: ViewState) -> np.ndarray:
-        """(1, 2, 3): the force's arrow, ending on the patch's centroid, ARROW_LENGTH for the largest
-        training force."""
+        """(1, 2, 3) in the page's units: the force's arrow, ending on the patch's centroid, ARROW_LENGTH
+        (normalised) for the largest training force."""
         largest = max(float(np.linalg.norm(np.maximum(np.abs(self.session.force_range.low),
                                                       np.abs(self.session.force_range.high)))), 1e-6)
         end = state.contact.mean(axis=0)
-        return np.stack([end - ARROW_LENGTH * state.force / largest, end])[None].astype(np.float32)
+        return self.shown(np.stack([end - ARROW_LENGTH * state.force / largest, end]), state.object_id)[None]
 
     def _show_template(self, object_id: int) -> None:
         """(Re)places SSD's mesh node with the object's template faces (objects may differ in them)."""
         self.shown_template = self.renderer.template(object_id)
-        self.mesh = self.server.scene.add_mesh_simple("/ssd", self.shown_template.vertices, self.shown_template.faces,
-                                                      color=SSD_COLOUR, side="double")
+        self.mesh = self.server.scene.add_mesh_simple("/ssd", self.shown(self.shown_template.vertices, object_id),
+                                                      self.shown_template.faces, color=SSD_COLOUR, side="double")
         self.mesh.on_click(self._on_mesh_click)
 
     def _refresh(self, contact_changed: bool = False) -> None:
@@ -433,10 +484,12 @@ class Viewer:
             return
         if self.renderer.template(state.object_id) is not self.shown_template:
             self._show_template(state.object_id)
-        self.mesh.vertices = vertices
+        if self.frame != self.placed:
+            self._place_layout()
+        self.mesh.vertices = self.shown(vertices)
         self.vertices = vertices
         if contact_changed:
-            self.patch.points = state.contact
+            self.patch.points = self.shown(state.contact)
             self._show_reference(state.reference)
         self.arrow.points = self._arrow_points(state)
         self.server.flush()  # send now, not at the end of the message window
@@ -452,7 +505,7 @@ class Viewer:
 
     def _show_reference(self, scene: Scene | None) -> None:
         if scene is not None:
-            self.truth.points = evenly_spaced(scene.surface, TRUTH_POINTS_SHOWN)
+            self.truth.points = self.shown(evenly_spaced(scene.surface, TRUTH_POINTS_SHOWN))
         self._show_truth(self.truth_checkbox.value and scene is not None)
 
     def _show_truth(self, visible: bool) -> None:
@@ -502,7 +555,8 @@ class Viewer:
         shape = comparison.module.render(comparison.model, state.object_id, contact, state.force)
         seconds = time.perf_counter() - start
         bar.value, bar.animated = 100.0, False
-        name, offset = f"/compare_{index}", (0.0, -COMPARISON_SPACING * (index + 1), 0.0)
+        transform = self.session.transforms[state.object_id]
+        name, offset = f"/compare_{index}", tuple(transform.scale * self._below(index))
         if index in self.compare_nodes:
             self.compare_nodes.pop(index).remove()
         if isinstance(shape, ReconstructionFailure):
@@ -510,11 +564,12 @@ class Viewer:
             text.content = f"{title}: no shape ({shape.reason})"
             return
         if isinstance(shape, SurfacePoints):
-            node = self.server.scene.add_point_cloud(name, np.asarray(shape.points, np.float32), COMPARE_COLOUR,
-                                                     point_size=0.01, precision="float32", position=offset)
+            node = self.server.scene.add_point_cloud(name, self.shown(shape.points, state.object_id), COMPARE_COLOUR,
+                                                     point_size=COMPARE_POINT_SIZE * transform.scale,
+                                                     precision="float32", position=offset)
         else:
-            node = self.server.scene.add_mesh_simple(name, shape.vertices, shape.faces, color=COMPARE_COLOUR,
-                                                     side="double", position=offset)
+            node = self.server.scene.add_mesh_simple(name, self.shown(shape.vertices, state.object_id), shape.faces,
+                                                     color=COMPARE_COLOUR, side="double", position=offset)
         self.compare_nodes[index] = node
         cd = None if state.reference is None else scoring.chamfer_x1e3(shape, state.reference)
         self.chamfer[comparison.method] = cd

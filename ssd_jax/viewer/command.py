@@ -6,6 +6,10 @@ sequence's object frame by frame, and the page shows each frame's observed
 points, tracked mesh and ground truth. ``--data``, ``--compare`` and
 ``--save-dir`` belong to the force sliders' page and are refused with it.
 
+``--units metric`` (``ssd_jax.units``) shows every geometry in metres of the
+shown object, by the transform the data records of it, and Save PLY writes
+metres; with ``--sequence`` the sequence file's lengths are then metres too.
+
 The page listens on 127.0.0.1 unless ``--host`` names another interface;
 then a warning on stderr says who can reach it (there is no
 authentication). Save PLY writes only into ``--save-dir`` (default: a
@@ -31,6 +35,8 @@ import sys
 import time
 from pathlib import Path
 
+from ssd_jax import units
+
 INSTALL_HINT = "pip install -e '.[view]'"
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8080
@@ -51,6 +57,7 @@ def add_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="port of the page (0: any free port)")
     parser.add_argument("--save-dir", help=f"the only folder Save PLY writes into (default: "
                                            f"'{SAVE_FOLDER_NAME}' beside the run)")
+    units.add_option(parser)
     parser.add_argument("--sequence", metavar="FILE",
                         help="a tracking sequence .npz: play it (the observed points, the run's tracked mesh and "
                              "the ground truth of each frame) instead of the force sliders")
@@ -164,8 +171,8 @@ def command_view(args: argparse.Namespace) -> None:
     if refusal is not None:
         raise SystemExit(f"error: {refusal}")
     try:
-        session = load_sequence_session(args.run, sequence) if sequence else load_session(args.run, args.data,
-                                                                                            args.compare)
+        session = (load_sequence_session(args.run, sequence, args.units) if sequence
+                   else load_session(args.run, args.data, args.compare, args.units))
     except ViewError as error:
         raise SystemExit(f"error: {error}") from None
     if sequence:

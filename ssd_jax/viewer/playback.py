@@ -1,6 +1,7 @@
 """Playing a tracking sequence, without any GUI: the sequence, its tracker, and every frame's answer kept.
 
     session = load_sequence_session("runs/ssd", "seq.npz")     # the SSD run, the sequence, a fresh Tracker
+    session = load_sequence_session("runs/ssd", "seq_in_metres.npz", units="metric")
     playback = Playback(session.sequence, session.tracker)
     shown = playback.frame(12)       # tracks frames 0-12 in order (those not tracked yet), keeps each answer
     shown = playback.frame(3)        # kept: no tracking
@@ -13,6 +14,12 @@ its kept answer. A bad frame (no point, a non-finite value, a force outside
 the range) is kept as the tracker's ``ReconstructionFailure`` ("frame N:
 ...") and the frames after it are tracked from the state before it, as the
 tracker does.
+
+With ``units="metric"`` the sequence file's lengths are metres in the
+object's frame: the session maps the sequence into the normalised frame by
+the transform the run's data records of the object (``ssd_jax.units``),
+tracks it there, and keeps that ``transform`` for the page to show the
+frames in metres.
 
 ``load_sequence_session`` raises ``ViewError`` with one line naming the
 option and file at fault: a sequence file that is missing or refused by its
@@ -31,9 +38,11 @@ import trimesh
 
 from ssd_jax.data import DataError
 from ssd_jax.data.sequence import FrameSequence, read_sequence
+from ssd_jax.data.transform import IDENTITY, ObjectTransform
 from ssd_jax.methods import ReconstructionFailure, TrainedModel
 from ssd_jax.track import Tracker, force_limit_of
-from ssd_jax.viewer.session import ViewError, load_ssd_run
+from ssd_jax.units import NORMALISED, sequence_to_normalised
+from ssd_jax.viewer.session import ViewError, dataset_path, load_ssd_run, read_dataset, shown_transforms
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,10 +50,11 @@ class SequenceSession:
     """What a sequence view reads from disk, once, and the tracker that follows it."""
 
     model: TrainedModel  # the SSD run
-    sequence: FrameSequence
+    sequence: FrameSequence  # in the normalised frame
     tracker: Tracker  # fresh: no frame tracked yet
     run_dir: Path
     sequence_path: Path
+    transform: ObjectTransform = IDENTITY  # the normalised frame to the shown units (metres for metric)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +70,10 @@ class TrackedFrame:
         return isinstance(self.answer, ReconstructionFailure)
 
 
-def load_sequence_session(run: str | Path, sequence_file: str | Path) -> SequenceSession:
-    """Reads the SSD run and the sequence and starts a tracker of the sequence's object, frames carrying
-    up to the run's force limit of it (``ssd_jax.track.force_limit_of``); ViewError if any is unusable."""
+def load_sequence_session(run: str | Path, sequence_file: str | Path, units: str = NORMALISED) -> SequenceSession:
+    """Reads the SSD run and the sequence (lengths in ``units``) and starts a tracker of the sequence's
+    object, frames carrying up to the run's force limit of it (``ssd_jax.track.force_limit_of``);
+    ViewError if any is unusable."""
     path = Path(sequence_file)
     if not path.is_file():
         raise ViewError(f"--sequence {path}: no such file")
@@ -71,12 +82,19 @@ def load_sequence_session(run: str | Path, sequence_file: str | Path) -> Sequenc
     except (DataError, OSError) as error:
         raise ViewError(f"--sequence {path}: unreadable sequence ({str(error).splitlines()[0]})") from None
     run_dir, record, model = load_ssd_run(run)
+    transform = IDENTITY
+    if units != NORMALISED:
+        data_path, data_source = dataset_path(None, record, run_dir)
+        transforms = shown_transforms(units, read_dataset(data_path, data_source), data_path,
+                                      [sequence.object_id], data_source)
+        transform = transforms[sequence.object_id]
+    sequence = sequence_to_normalised(sequence, transform)
     limit = force_limit_of((record or {}).get("training_range") or {}, sequence.object_id)
     try:
         tracker = Tracker(model, sequence.object_id, force_limit=limit)
     except ValueError as error:
         raise ViewError(f"--sequence {path}: --run {run_dir} cannot track it ({error})") from None
-    return SequenceSession(model, sequence, tracker, run_dir, path)
+    return SequenceSession(model, sequence, tracker, run_dir, path, transform)
 
 
 class Playback:

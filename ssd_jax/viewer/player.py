@@ -16,12 +16,17 @@ tracker takes longer) until the last frame or Pause; Play at the last frame
 starts again from frame 0. A refused frame hides the mesh, is named in the
 status, and play goes on.
 
+The playback's sequence and answers are in the normalised frame; the page
+shows them mapped by ``transform`` (the session's: metres of the object for
+``--units metric``, the identity otherwise), the camera and point sizes
+with them.
+
 What a page sends is checked on the server (``validate.check_frame``): a
 frame that is not a whole number within the sequence is refused with a
 message in the panel, the slider goes back to the shown frame (and to its
 bounds, if the page rewrote them), and nothing is tracked.
 
-    viewer = SequenceViewer(playback, viser.ViserServer(host="127.0.0.1", port=8080), title)
+    viewer = SequenceViewer(playback, viser.ViserServer(host="127.0.0.1", port=8080), title, transform=IDENTITY)
     viewer.frame_slider.value = 5     # fires on_update: tracks frames 1-5, shows frame 5
     viewer.play()                     # a thread shows frame 6, 7, ... until the last
     viewer.pause()
@@ -36,13 +41,16 @@ import numpy as np
 import trimesh
 import viser
 
-from ssd_jax.viewer.app import SEE_THROUGH, SSD_COLOUR, TRUTH_COLOUR, TRUTH_POINTS_SHOWN, evenly_spaced
+from ssd_jax.data.transform import IDENTITY, ObjectTransform
+from ssd_jax.viewer.app import (CAMERA_DIRECTION, SEE_THROUGH, SSD_COLOUR, TRUTH_COLOUR, TRUTH_POINT_SIZE,
+                                TRUTH_POINTS_SHOWN, evenly_spaced)
 from ssd_jax.viewer.playback import (Playback, SequenceSession, finite_rows, frame_text, next_frame,
                                      status_line)
 from ssd_jax.viewer.validate import Refused, check_frame
 
 PLAY_FRAME_SECONDS = 0.1  # the time between two frames of play: ten frames a second, at most
 OBSERVED_COLOUR = (40, 40, 40)
+OBSERVED_POINT_SIZE = 0.007  # normalised units
 STOP_SECONDS = 10.0  # longest wait for the play thread's current frame when the viewer stops
 
 
@@ -50,9 +58,10 @@ class SequenceViewer:
     """The GUI and scene of one sequence's playback on a viser server; every handler takes ``_lock``."""
 
     def __init__(self, playback: Playback, server: viser.ViserServer, title: str,
-                 frame_seconds: float = PLAY_FRAME_SECONDS):
+                 frame_seconds: float = PLAY_FRAME_SECONDS, transform: ObjectTransform = IDENTITY):
         self.playback = playback
         self.server = server
+        self.frame = transform  # the normalised frame to the page's units
         self.frame_seconds = float(frame_seconds)
         self._lock = threading.RLock()
         self._syncing = False  # True while the viewer sets its own handles (their callbacks then do nothing)
@@ -71,16 +80,20 @@ class SequenceViewer:
 
     # --- construction -------------------------------------------------------------------------------
 
+    def shown(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) float32: normalised points (N, 3) in the page's units."""
+        return self.frame.to_metres(points).astype(np.float32)
+
     def _build_scene(self) -> None:
         scene = self.server.scene
         scene.set_up_direction("+y")
-        self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
-        self.server.initial_camera.position = (1.7, 0.6, 0.9)
+        self.server.initial_camera.look_at = tuple(self.shown(np.zeros((1, 3)))[0])
+        self.server.initial_camera.position = tuple(self.shown(np.array([CAMERA_DIRECTION]))[0])
         empty = np.zeros((0, 3), np.float32)
-        self.observed = scene.add_point_cloud("/observed", empty, OBSERVED_COLOUR, point_size=0.007,
-                                              precision="float32")
-        self.truth = scene.add_point_cloud("/ground_truth", empty, TRUTH_COLOUR, point_size=0.005,
-                                           precision="float32")
+        self.observed = scene.add_point_cloud("/observed", empty, OBSERVED_COLOUR,
+                                              point_size=OBSERVED_POINT_SIZE * self.frame.scale, precision="float32")
+        self.truth = scene.add_point_cloud("/ground_truth", empty, TRUTH_COLOUR,
+                                           point_size=TRUTH_POINT_SIZE * self.frame.scale, precision="float32")
 
     def _build_gui(self, title: str) -> None:
         gui, last = self.server.gui, len(self.playback) - 1
@@ -194,9 +207,9 @@ class SequenceViewer:
         sequence, before = self.playback.sequence, len(self.playback.tracked)
         shown = self.playback.frame(index)
         seen = finite_rows(sequence.observed[index])
-        self.observed.points = seen
+        self.observed.points = self.shown(seen)
         self.observed.visible = len(seen) > 0
-        self.truth.points = evenly_spaced(sequence.surface(index), TRUTH_POINTS_SHOWN)
+        self.truth.points = self.shown(evenly_spaced(sequence.surface(index), TRUTH_POINTS_SHOWN))
         if shown.refused:
             if self.mesh is not None:
                 self.mesh.visible = False
@@ -218,12 +231,12 @@ class SequenceViewer:
         """Moves the mesh node's vertices, or makes the node anew where the faces differ from its own."""
         faces = np.asarray(mesh.faces)
         if self.mesh is None or not np.array_equal(self._faces, faces):
-            self.mesh = self.server.scene.add_mesh_simple("/tracked", mesh.vertices, faces, color=SSD_COLOUR,
-                                                          side="double")
+            self.mesh = self.server.scene.add_mesh_simple("/tracked", self.shown(mesh.vertices), faces,
+                                                          color=SSD_COLOUR, side="double")
             self._faces = faces.copy()
             self._show_truth(bool(self.truth_checkbox.value))
         else:
-            self.mesh.vertices = mesh.vertices
+            self.mesh.vertices = self.shown(mesh.vertices)
         self.mesh.visible = True
 
     def _show_truth(self, visible: bool) -> None:
@@ -238,6 +251,6 @@ def serve_sequence(session: SequenceSession, host: str, port: int,
     """A viser server on ``host``:``port`` (0: any free port) playing the session's sequence."""
     sequence = session.sequence
     title = (f"**SSD** `{session.run_dir}` tracking `{session.sequence_path.name}`: object {sequence.object_id}, "
-             f"{len(sequence)} frames")
+             f"{len(sequence)} frames, lengths " + ("normalised" if session.transform == IDENTITY else "in metres"))
     return SequenceViewer(Playback(sequence, session.tracker), viser.ViserServer(host=host, port=port, verbose=False),
-                          title, frame_seconds)
+                          title, frame_seconds, session.transform)

@@ -1,6 +1,6 @@
 """What the viewer shows, without any GUI: the SSD run, its dataset, the training force range, patches, renders.
 
-    session = load_session("runs/ssd", data=None, compare=["runs/virdo"])
+    session = load_session("runs/ssd", data=None, compare=["runs/virdo"], units="metric")
     renderer = SSDRenderer(session.model)                          # compiles its one call
     vertices = renderer.vertices(object_id, contact, force)       # (V, 3), the fast path
     contact = patch_at(samples, hit, session.patch_radius[object_id], session.patch_size[object_id])
@@ -12,6 +12,11 @@ set the force sliders' range; without ``cli.json`` every deformed scene of
 the run's objects does, and the session says so) and the comparison runs.
 Anything unreadable raises ``ViewError`` with one line naming the option and
 file at fault.
+
+The session works in the data's normalised frame; ``units`` is the frame the
+page shows (``ssd_jax.units``): ``transforms`` holds each object's map from
+the normalised frame to it (the identity for ``normalised``, the data's
+recorded transform to metres for ``metric``).
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ import trimesh
 
 from ssd_jax import methods
 from ssd_jax.data import DataError, Dataset, Scene, load, splits
+from ssd_jax.data.transform import ObjectTransform
+from ssd_jax.units import NORMALISED, units_transforms
 from ssd_jax.data.packing import pad_contacts
 from ssd_jax.ssd.reconstruct import nominal_contact, render_vertices, subsample_contact
 from ssd_jax.ssd.template import pad_vertices
@@ -81,6 +88,8 @@ class Session:
     comparisons: tuple[Comparison, ...]
     run_dir: Path
     data_path: Path
+    units: str  # what the page shows: "normalised" or "metric" (ssd_jax.units)
+    transforms: dict[int, ObjectTransform]  # object id -> its map from the normalised frame to ``units``
 
     def scenes_of(self, object_id: int) -> tuple[Scene, ...]:
         """The dataset's scenes of one object: nominal first, then by deformation id."""
@@ -209,7 +218,7 @@ def load_model(method: str, run_dir: Path, option: str) -> methods.TrainedModel:
         raise ViewError(f"{option} {run_dir}: not a readable {method} run ({reason})") from None
 
 
-def _dataset_path(data: str | None, record: dict | None, run_dir: Path) -> tuple[Path, str]:
+def dataset_path(data: str | None, record: dict | None, run_dir: Path) -> tuple[Path, str]:
     """``--data``, else the run's recorded dataset, else the simulator's ``paper`` dataset; and where it
     came from (for messages)."""
     from ssd_jax.sim import default_dataset_path, resolve_data_path
@@ -221,7 +230,7 @@ def _dataset_path(data: str | None, record: dict | None, run_dir: Path) -> tuple
     return default_dataset_path("paper"), "the simulator's dataset"
 
 
-def _read_dataset(path: Path, option: str) -> Dataset:
+def read_dataset(path: Path, option: str) -> Dataset:
     """The dataset at ``path``; ViewError naming ``option`` if it is missing or unreadable."""
     if not path.is_file():
         raise ViewError(f"{option} {path}: no such file")
@@ -270,11 +279,23 @@ def load_ssd_run(run: str | Path) -> tuple[Path, dict | None, methods.TrainedMod
     return run_dir, record, load_model("ssd", run_dir, "--run")
 
 
-def load_session(run: str | Path, data: str | None = None, compare: Sequence[str | Path] = ()) -> Session:
-    """Reads the SSD run, its dataset and the comparison runs; ViewError with one line if any is unusable."""
+def shown_transforms(units: str, dataset: Dataset, data_path: Path, objects: Sequence[int],
+                     option: str) -> dict[int, ObjectTransform]:
+    """``ssd_jax.units.units_transforms`` of the objects in ``dataset``; ViewError naming ``option`` and
+    the data where it cannot give one."""
+    try:
+        return units_transforms(units, dataset, data_path, objects)
+    except DataError as error:
+        raise ViewError(f"{option} {data_path}: no transform to {units} units ({error})") from None
+
+
+def load_session(run: str | Path, data: str | None = None, compare: Sequence[str | Path] = (),
+                 units: str = NORMALISED) -> Session:
+    """Reads the SSD run, its dataset and the comparison runs, shown in ``units``; ViewError with one line
+    if any is unusable."""
     run_dir, record, model = load_ssd_run(run)
-    data_path, data_source = _dataset_path(data, record, run_dir)
-    dataset = _read_dataset(data_path, data_source)
+    data_path, data_source = dataset_path(data, record, run_dir)
+    dataset = read_dataset(data_path, data_source)
     objects = tuple(sorted(model.extras["trained_objects"]))
     missing = sorted(set(objects) - set(dataset.object_ids))
     if missing:
@@ -290,4 +311,5 @@ def load_session(run: str | Path, data: str | None = None, compare: Sequence[str
         model=model, dataset=dataset.select(lambda s: s.object_id in objects), objects=objects,
         object_names=names, test_keys=test_keys, force_range=training_force_range(trained, source),
         patch_radius=radius, patch_size=size, comparisons=comparisons, run_dir=run_dir, data_path=data_path,
+        units=units, transforms=shown_transforms(units, dataset, data_path, objects, data_source),
     )

@@ -34,7 +34,7 @@ PLY_SUFFIX = ".ply"
 MAX_NAME_BYTES = 255  # a file name's limit on common file systems
 FORCE_NAMES = ("fx", "fy", "fz")
 FORCE_TOLERANCE = 1e-6  # relative to a slider's span: a step's rounding past its end is still accepted
-MAX_RAY_COORDINATE = 1e6  # normalised units; the shapes lie within a few units of the origin
+MAX_RAY_COORDINATE = 1e6  # the page's units (normalised, or metres); the shapes lie within a few of the origin
 QUOTED_CHARACTERS = 60  # most characters of a refused value quoted back in a message
 
 
