@@ -64,27 +64,25 @@ def kept_count(count: int, trim: float) -> int:
     return max(1, count - int(np.floor(trim * count)))
 
 
-def reduce(loss: RobustLoss, costs):
-    """(...,) the robust mean of squared distances ``costs`` (..., M) over the last axis, in JAX."""
+def _reduce(xp, loss: RobustLoss, costs):
+    """The robust mean of ``costs`` (..., M) over the last axis with the array module ``xp``."""
     if loss.kind == "trimmed":
-        return jnp.mean(jnp.sort(costs, axis=-1)[..., :kept_count(costs.shape[-1], loss.trim)], axis=-1)
+        return xp.mean(xp.sort(costs, axis=-1)[..., :kept_count(costs.shape[-1], loss.trim)], axis=-1)
     if loss.kind == "huber":
         delta_sq = loss.delta**2
-        far = 2.0 * loss.delta * jnp.sqrt(jnp.maximum(costs, delta_sq)) - delta_sq
-        return jnp.mean(jnp.where(costs <= delta_sq, costs, far), axis=-1)
-    return jnp.mean(costs, axis=-1)
+        far = 2.0 * loss.delta * xp.sqrt(xp.maximum(costs, delta_sq)) - delta_sq
+        return xp.mean(xp.where(costs <= delta_sq, costs, far), axis=-1)
+    return xp.mean(costs, axis=-1)
+
+
+def reduce(loss: RobustLoss, costs):
+    """(...,) the robust mean of squared distances ``costs`` (..., M) over the last axis, in JAX."""
+    return _reduce(jnp, loss, costs)
 
 
 def reduce_numpy(loss: RobustLoss, costs: np.ndarray) -> np.ndarray:
     """``reduce`` on NumPy arrays, in float64."""
-    costs = np.asarray(costs, np.float64)
-    if loss.kind == "trimmed":
-        return np.mean(np.sort(costs, axis=-1)[..., :kept_count(costs.shape[-1], loss.trim)], axis=-1)
-    if loss.kind == "huber":
-        delta_sq = loss.delta**2
-        far = 2.0 * loss.delta * np.sqrt(np.maximum(costs, delta_sq)) - delta_sq
-        return np.mean(np.where(costs <= delta_sq, costs, far), axis=-1)
-    return np.mean(costs, axis=-1)
+    return _reduce(np, loss, np.asarray(costs, np.float64))
 
 
 def robust_best_fit(records: SceneRecords, object_id: int, observed: np.ndarray, force: np.ndarray,
