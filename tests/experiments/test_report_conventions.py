@@ -1,8 +1,9 @@
 """Tests of the report's Chamfer conventions (``experiments.report --convention``) on the committed runs.
 
 ``pytorch3d`` must be exactly twice the paper's convention, ours and the paper's alike; ``l1`` and ``mm``
-come from per-scene fields that the committed runs predate, so their cells must say "unavailable" (never a
-number), and a run that records the fields must show their means. The formulas themselves are checked
+come from per-scene fields that older runs lack, so their cells must say "unavailable" (never a number;
+checked on the committed runs with both fields dropped), and a run that records the fields must show
+their means. The formulas themselves are checked
 against an all-pairs brute force in tests/test_scoring.py.
 """
 
@@ -83,9 +84,36 @@ def test_pytorch3d_report_shows_twice_the_paper_convention_on_both_sides(committ
     assert verdicts(page) == verdicts(paper_page) and len(verdicts(page)) >= 11
 
 
+def without_per_scene_field(value, field: str):
+    """``value`` (a results document, or any part of one) with ``field`` dropped from every per-scene entry."""
+    if isinstance(value, dict):
+        return {k: without_per_scene_field(v, field) for k, v in value.items() if k != field}
+    if isinstance(value, list):
+        return [without_per_scene_field(v, field) for v in value]
+    return value
+
+
+@pytest.fixture(scope="module")
+def committed_without_new_fields(tmp_path_factory) -> Path:
+    """The committed results as runs that predate ``cd_l1`` and ``scale`` wrote them: both fields dropped."""
+    root = tmp_path_factory.mktemp("predating")
+    for path in COMMITTED.rglob("*"):
+        target = root / path.relative_to(COMMITTED)
+        if path.is_dir():
+            target.mkdir(parents=True, exist_ok=True)
+        elif path.suffix in (".json", ".jsonl"):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            lines = path.read_text().splitlines() if path.suffix == ".jsonl" else [path.read_text()]
+            stripped = [json.dumps(without_per_scene_field(without_per_scene_field(json.loads(line), "cd_l1"), "scale"))
+                        for line in lines if line.strip()]
+            target.write_text("\n".join(stripped) + "\n")
+    return root
+
+
 @pytest.mark.parametrize("convention, field", [("l1", "cd_l1"), ("mm", "scale")])
-def test_committed_runs_predate_l1_and_mm_and_their_cells_say_so(convention, field):
-    page = report.build_report(COMMITTED, data=report.HEADLINE_DATA, convention=convention)
+def test_runs_that_predate_l1_and_mm_say_so_in_their_cells(committed_without_new_fields, convention, field):
+    results = committed_without_new_fields
+    page = report.build_report(results, data=report.HEADLINE_DATA, convention=convention)
     unavailable = f"unavailable: no per-scene {field}"
     row = table_row(page, "| SSD | none in")  # Table I
     assert row[1] == row[3] == f"none in {convention}" and row[2] == row[4] == unavailable
@@ -94,7 +122,7 @@ def test_committed_runs_predate_l1_and_mm_and_their_cells_say_so(convention, fie
     assert table_row(page, "| SSD, ours |")[1:] == [unavailable] * 5  # Table III
     assert f"The paper has no numbers in `{convention}`." in page
     assert f'"unavailable: no per-scene {field}"' in page  # the page says what the word means
-    assert "none in" not in report.build_report(COMMITTED, data=report.HEADLINE_DATA)
+    assert "none in" not in report.build_report(results, data=report.HEADLINE_DATA)
 
 
 def with_new_fields(entry: dict, seed: int) -> dict:
