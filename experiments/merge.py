@@ -33,9 +33,9 @@ def merged(source: dict, target: dict, method: str) -> dict:
         raise ValueError(f"not the same run: {', '.join(differences)} differ")
     if method not in source["methods"]:
         raise ValueError(f"the source run has no entry of {method!r}")
+    finished = f" (finished {source['finished']})" if "finished" in source else ""  # state estimation has none
     entry = {**source["methods"][method],
-             "merged_from": f"a run of {method} alone (finished {source['finished']}); its meshes and "
-                            "figures are not in this folder's"}
+             "merged_from": f"a run of {method} alone{finished}; its meshes and figures are not in this folder's"}
     methods = {**target["methods"], method: entry}
     return {**target, "methods": {name: methods[name] for name in common.METHODS if name in methods}}
 

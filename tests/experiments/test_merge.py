@@ -35,3 +35,11 @@ def test_another_run_is_refused_naming_what_differs(field, value):
 def test_a_method_the_source_lacks_is_refused():
     with pytest.raises(ValueError, match="no entry of 'nearest'"):
         merge.merged(document({"ssd": {}}), document({"ssd": {}}), "nearest")
+
+
+def test_a_run_that_records_no_finishing_time_is_merged_and_says_it_ran_alone():
+    """The state estimation's documents have no "finished" field."""
+    source = {key: value for key, value in document({"nearest": {"cd_mean": 3.0}}).items() if key != "finished"}
+    result = merge.merged(source, document({"ssd": {"cd_mean": 1.0}}), "nearest")
+    assert result["methods"]["nearest"]["merged_from"].startswith("a run of nearest alone;")
+    assert result["methods"]["ssd"] == {"cd_mean": 1.0}
