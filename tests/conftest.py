@@ -34,3 +34,27 @@ from tests.helpers import make_dataset  # noqa: E402
 def small_dataset():
     """3 objects x (nominal + 6 deformations) of analytic shapes; see tests/helpers.py."""
     return make_dataset(num_objects=3, num_deformations=6)
+
+
+# The files that take longest (each over half a minute on 2 cores), started first: the two
+# workers then end together instead of one finishing a long file while the other idles.
+LONG_FILES = (
+    "tests/test_data_parallel.py",
+    "tests/benchmarks/test_benchmarks.py",
+    "tests/test_own_data_tutorial.py",
+    "tests/experiments/test_experiments.py",
+    "tests/test_track_experiment.py",
+    "tests/test_viewer_sequence_browser.py",
+    "tests/test_cli.py",
+    "tests/virdo/test_train.py",
+    "tests/experiments/test_adaptation.py",
+    "tests/experiments/test_state_estimation.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Runs LONG_FILES first, in that order, and every other file after them in collection order
+    (a stable sort, the same on every xdist worker)."""
+    rank = {name: position for position, name in enumerate(LONG_FILES)}
+    root = config.rootpath
+    items.sort(key=lambda item: rank.get(item.path.relative_to(root).as_posix(), len(LONG_FILES)))
