@@ -3,8 +3,8 @@
 ``pytorch3d`` must be exactly twice the paper's convention, ours and the paper's alike; ``l1`` and ``mm``
 come from per-scene fields that older runs lack, so their cells must say "unavailable" (never a number;
 checked on the committed runs with both fields dropped), and a run that records the fields must show
-their means. The formulas themselves are checked
-against an all-pairs brute force in tests/test_scoring.py.
+their means. The formulas themselves are checked against an all-pairs brute force in
+tests/test_scoring.py.
 """
 
 from __future__ import annotations
@@ -84,12 +84,12 @@ def test_pytorch3d_report_shows_twice_the_paper_convention_on_both_sides(committ
     assert verdicts(page) == verdicts(paper_page) and len(verdicts(page)) >= 11
 
 
-def without_per_scene_field(value, field: str):
-    """``value`` (a results document, or any part of one) with ``field`` dropped from every per-scene entry."""
+def without_fields(value, fields: tuple[str, ...]):
+    """``value`` (a results document, or any part of one) with every key in ``fields`` dropped, at any depth."""
     if isinstance(value, dict):
-        return {k: without_per_scene_field(v, field) for k, v in value.items() if k != field}
+        return {k: without_fields(v, fields) for k, v in value.items() if k not in fields}
     if isinstance(value, list):
-        return [without_per_scene_field(v, field) for v in value]
+        return [without_fields(v, fields) for v in value]
     return value
 
 
@@ -104,7 +104,7 @@ def committed_without_new_fields(tmp_path_factory) -> Path:
         elif path.suffix in (".json", ".jsonl"):
             target.parent.mkdir(parents=True, exist_ok=True)
             lines = path.read_text().splitlines() if path.suffix == ".jsonl" else [path.read_text()]
-            stripped = [json.dumps(without_per_scene_field(without_per_scene_field(json.loads(line), "cd_l1"), "scale"))
+            stripped = [json.dumps(without_fields(json.loads(line), ("cd_l1", "scale")))
                         for line in lines if line.strip()]
             target.write_text("\n".join(stripped) + "\n")
     return root
